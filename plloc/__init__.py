@@ -1,0 +1,23 @@
+"""plloc: joint point-line local features (UPAL) for visual localization and SfM.
+
+Conventions at every API boundary: pixel coordinates use COLMAP's convention (the
+centre of the top-left pixel is (0.5, 0.5)); poses are ``cam_from_world``.
+"""
+
+__version__ = "0.1.0"
+
+from .extractor import Extractor, ExtractorConfig, load_model
+from .io import read_features
+from .lines import LineConfig, detect_lines
+from .types import Features
+
+__all__ = [
+    "Extractor",
+    "ExtractorConfig",
+    "Features",
+    "LineConfig",
+    "__version__",
+    "detect_lines",
+    "load_model",
+    "read_features",
+]

@@ -1,0 +1,236 @@
+"""Point + line extraction with a UPAL (or ALIKED) network.
+
+``load_model`` returns an ``Extractor``; ``Extractor.extract`` runs the network once and
+derives keypoints (DKD), descriptors (SDDH), lines (fast LSD on the distance field, or
+classical LSD for point-only checkpoints) and per-endpoint line descriptors from the
+same feature map. All outputs are in original-image pixels, COLMAP convention (centre
+of the top-left pixel at (0.5, 0.5)).
+
+On CPUs with bf16 support the dense network runs under ``torch.autocast`` (bf16) with
+channels_last memory (2.5-4x faster here); keypoint scores, soft-argmax and descriptor
+sampling stay in fp32. ``precision="fp32"`` turns this off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import warnings
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .image import resize_max_side, rgb_to_grey, to_float_rgb, to_grey_uint8
+from .lines.detect import LineConfig, detect_lines
+from .models.upal import UPAL, dkd
+from .models.weights import load_network
+from .types import Features
+
+logger = logging.getLogger(__name__)
+
+MIN_SIDE = 8
+
+
+@dataclass(frozen=True)
+class ExtractorConfig:
+    """Extraction options (the CLI exposes the same defaults)."""
+
+    max_keypoints: int = 2048
+    max_lines: int = 3000
+    resize: int | None = None  # max image side for the network; None: full resolution
+    max_side: int = 4096  # larger images are resized with a warning when resize is None
+    nms_radius: int | None = None  # None: 3 for UPAL, 2 for ALIKED checkpoints
+    detection_threshold: float = 0.0
+    min_line_length: float = 15.0  # pixels, original image
+    precision: str = "auto"  # "auto" | "fp32" | "bf16"
+
+    @classmethod
+    def from_dict(cls, options: dict) -> ExtractorConfig:
+        valid = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - valid)
+        if unknown:
+            raise ValueError(f"Unknown extractor option(s) {unknown}; valid options: {sorted(valid)}.")
+        conf = replace(cls(), **options)
+        if conf.precision not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {conf.precision!r}.")
+        if conf.max_keypoints < 0 or conf.max_lines < 0:
+            raise ValueError("max_keypoints and max_lines must be >= 0.")
+        if conf.resize is not None and conf.resize < MIN_SIDE:
+            raise ValueError(f"resize must be >= {MIN_SIDE} pixels or None, got {conf.resize}.")
+        return conf
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device='cuda' was asked for but CUDA is not available; use 'cpu' or 'auto'.")
+    return dev
+
+
+def cpu_supports_bf16() -> bool:
+    try:
+        return bool(torch.backends.mkldnn.is_available()) and bool(
+            torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        )
+    except (AttributeError, RuntimeError):
+        return False
+
+
+class Extractor:
+    """A loaded network plus extraction options. Build with ``plloc.load_model``."""
+
+    def __init__(
+        self,
+        net: UPAL,
+        config: ExtractorConfig | None = None,
+        device: str | torch.device = "auto",
+        kind: str = "plloc",
+        line_options: dict | None = None,
+    ):
+        self.device = resolve_device(device)
+        self.kind = kind
+        self.config = config or ExtractorConfig()
+        self.line_config = LineConfig.from_dict(line_options or {})
+        self.net = net.to(self.device).eval()
+        self.use_bf16 = self._want_bf16(self.config.precision)
+        if self.use_bf16 and self.device.type == "cpu":
+            self.net = self.net.to(memory_format=torch.channels_last)
+
+    def _want_bf16(self, precision: str) -> bool:
+        if precision == "fp32":
+            return False
+        if self.device.type == "cuda":
+            return precision == "bf16" or torch.cuda.is_bf16_supported()
+        supported = cpu_supports_bf16()
+        if precision == "bf16" and not supported:
+            warnings.warn("This CPU has no bf16 support; running in fp32.", stacklevel=2)
+        return supported
+
+    @property
+    def has_distance_field(self) -> bool:
+        return self.net.has_distance_field
+
+    @property
+    def nms_radius(self) -> int:
+        if self.config.nms_radius is not None:
+            return self.config.nms_radius
+        return 2 if self.kind == "aliked" else 3
+
+    def _autocast(self):
+        if not self.use_bf16:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    @torch.inference_mode()
+    def extract(
+        self,
+        image: np.ndarray | torch.Tensor,
+        max_keypoints: int | None = None,
+        max_lines: int | None = None,
+        resize: int | None = None,
+    ) -> Features:
+        """Extract keypoints, descriptors, lines and line descriptors from one image.
+
+        Args:
+            image: H x W x 3 RGB / H x W grey array (uint8, uint16, float in [0, 1]) or a
+                float tensor (H x W, 3 x H x W, 1 x 3 x H x W) in [0, 1].
+            max_keypoints, max_lines, resize: override the extractor's config.
+
+        Returns:
+            ``Features`` in original-image pixels, COLMAP convention.
+        """
+        c = self.config
+        max_keypoints = c.max_keypoints if max_keypoints is None else max_keypoints
+        max_lines = c.max_lines if max_lines is None else max_lines
+        resize = c.resize if resize is None else resize
+        rgb = to_float_rgb(image)
+        _, h0, w0 = rgb.shape
+        if min(h0, w0) < MIN_SIDE:
+            warnings.warn(
+                f"Image of {w0}x{h0} px is too small to extract features (< {MIN_SIDE} px).", stacklevel=2
+            )
+            return Features.empty((w0, h0))
+        if resize is None and max(h0, w0) > c.max_side:
+            warnings.warn(f"Image of {w0}x{h0} px is resized to {c.max_side} px (max_side).", stacklevel=2)
+            resize = c.max_side
+        if resize is not None and max(h0, w0) != resize:
+            rgb = resize_max_side(rgb, resize)
+        _, h, w = rgb.shape
+        sx, sy = w0 / w, h0 / h
+
+        x = rgb[None].to(self.device)
+        if self.use_bf16 and self.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        with self._autocast():
+            dense = self.net.forward_dense(x)
+        feats = dense.features[0]
+        heat = dense.heatmap[0].float()
+
+        kpts, scores, _ = dkd(heat, max_keypoints, self.nms_radius, c.detection_threshold)
+        sddh = self.net.descriptor_branch
+        desc = sddh(feats, kpts) if len(kpts) else torch.zeros((0, feats.shape[0]))
+
+        df = dense.distance_field
+        line_conf = replace(self.line_config, min_length=c.min_line_length / max(sx, sy), max_lines=max_lines)
+        if df is not None:
+            grey = rgb_to_grey(rgb).to(self.device)
+            lines, lscores = detect_lines(grey / 255.0, df[0, 0], **line_conf.to_dict())
+        else:
+            lines, lscores = detect_lines(to_grey_uint8(rgb), **line_conf.to_dict())
+        if max_lines == 0:
+            lines, lscores = lines[:0], lscores[:0]
+        if len(lines):
+            ends = torch.from_numpy(lines.reshape(-1, 2)).to(self.device) - 0.5
+            ends[:, 0].clamp_(0, w - 1)
+            ends[:, 1].clamp_(0, h - 1)
+            ldesc = sddh(feats, ends).view(len(lines), 2, -1)
+        else:
+            ldesc = torch.zeros((0, 2, feats.shape[0]))
+
+        scale = np.array([sx, sy], np.float32)
+        return Features(
+            keypoints=((kpts.cpu().numpy() + 0.5) * scale).astype(np.float32),
+            keypoint_scores=scores.cpu().numpy().astype(np.float32),
+            descriptors=desc.cpu().numpy().astype(np.float32),
+            lines=(lines * scale).astype(np.float32),
+            line_scores=lscores.astype(np.float32),
+            line_descriptors=ldesc.cpu().numpy().astype(np.float32),
+            image_size=(w0, h0),
+            distance_field=None if df is None else df[0, 0].cpu().numpy().astype(np.float32),
+        )
+
+    def describe(self) -> dict:
+        """What produced the features (stored in feature files)."""
+        return {
+            "kind": self.kind,
+            "extractor": self.config.to_dict(),
+            "lines": self.line_config.to_dict(),
+            "distance_field": self.has_distance_field,
+        }
+
+
+def load_model(
+    weights: str | Path | None = None,
+    device: str | torch.device = "auto",
+    **options,
+) -> Extractor:
+    """Load a point-line model ready for ``.extract``.
+
+    Args:
+        weights: a plloc checkpoint, the official ``upal.tar`` or an ALIKED ``.pth``;
+            None loads plloc's embedded default weights.
+        device: "auto" (CUDA when available), "cpu" or "cuda".
+        **options: ``ExtractorConfig`` fields (max_keypoints, resize, precision, ...);
+            ``line_options`` (a dict of ``LineConfig`` fields) tunes the line detector.
+    """
+    line_options = options.pop("line_options", None)
+    config = ExtractorConfig.from_dict(options)
+    net, kind, _ = load_network(weights)
+    return Extractor(net, config, device=device, kind=kind, line_options=line_options)

@@ -1,0 +1,117 @@
+"""Image reading and normalisation shared by the network and the line detector.
+
+Accepted inputs: H x W (grey) or H x W x {1, 3, 4} numpy arrays in uint8, uint16 or
+float ([0, 1]); torch tensors H x W, C x H x W or 1 x C x H x W, float in [0, 1].
+Colour arrays are RGB; RGBA drops alpha. Anything else raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+logger = logging.getLogger(__name__)
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an image file as RGB (H x W x 3) or grey (H x W), keeping its bit depth."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Image not found: {path}. Check the path.")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ValueError(
+            f"Cannot decode image {path}: the file is empty, truncated or not an image "
+            f"OpenCV can read ({', '.join(IMAGE_EXTENSIONS)})."
+        )
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2RGBA if img.shape[2] == 4 else cv2.COLOR_BGR2RGB
+        if img.shape[2] in (3, 4):
+            img = cv2.cvtColor(img, code)
+    return img
+
+
+def _check_array(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
+    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+        raise ValueError(f"Unsupported image shape {image.shape}: pass H x W (grey) or H x W x 3 (RGB).")
+    if image.size == 0:
+        raise ValueError(f"Empty image of shape {image.shape}.")
+    return image
+
+
+def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """Convert any accepted input to a float32 tensor 3 x H x W in [0, 1] (CPU)."""
+    if isinstance(image, torch.Tensor):
+        t = image.detach().to("cpu", torch.float32)
+        if t.ndim == 4:
+            if t.shape[0] != 1:
+                raise ValueError(f"Pass one image at a time, got a batch of shape {tuple(t.shape)}.")
+            t = t[0]
+        if t.ndim == 2:
+            t = t[None]
+        if t.ndim != 3 or t.shape[0] not in (1, 3, 4):
+            raise ValueError(
+                f"Unsupported tensor shape {tuple(image.shape)}: pass H x W, 3 x H x W or 1 x 3 x H x W."
+            )
+        t = t[:3] if t.shape[0] >= 3 else t.expand(3, -1, -1)
+        if not torch.isfinite(t).all():
+            raise ValueError("The image tensor holds NaN or inf values.")
+        return t.clamp(0, 1).contiguous()
+    image = _check_array(np.asarray(image))
+    if image.dtype == np.uint8:
+        arr = image.astype(np.float32) / 255.0
+    elif image.dtype == np.uint16:
+        arr = image.astype(np.float32) / 65535.0
+    elif np.issubdtype(image.dtype, np.floating):
+        arr = image.astype(np.float32)
+        if not np.isfinite(arr).all():
+            raise ValueError("The image holds NaN or inf values.")
+        if arr.max() > 1.0 + 1e-3:
+            raise ValueError("Float images must be in [0, 1]; divide 8-bit values by 255.")
+    elif np.issubdtype(image.dtype, np.integer) or image.dtype == np.bool_:
+        arr = np.clip(image.astype(np.float32), 0, 255) / 255.0
+    else:
+        raise ValueError(f"Unsupported image dtype {image.dtype}.")
+    t = torch.from_numpy(np.ascontiguousarray(arr))
+    t = t[None].expand(3, -1, -1) if t.ndim == 2 else t.permute(2, 0, 1)
+    return t.clamp(0, 1).contiguous()
+
+
+def rgb_to_grey(rgb: torch.Tensor) -> torch.Tensor:
+    """3 x H x W in [0, 1] -> H x W grey in [0, 255] (ITU-R 601 weights, as OpenCV)."""
+    w = rgb.new_tensor([0.299, 0.587, 0.114]).view(3, 1, 1)
+    return (rgb * w).sum(0) * 255.0
+
+
+def to_grey_uint8(image: np.ndarray | torch.Tensor) -> np.ndarray:
+    """Any accepted input -> H x W uint8 grey."""
+    if isinstance(image, np.ndarray) and image.dtype == np.uint8:
+        img = _check_array(image)
+        if img.ndim == 2:
+            return np.ascontiguousarray(img)
+        return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+    grey = rgb_to_grey(to_float_rgb(image))
+    return np.clip(grey.round(), 0, 255).to(torch.uint8).numpy()
+
+
+def resize_max_side(image: torch.Tensor, max_side: int) -> torch.Tensor:
+    """Resize a C x H x W tensor so that its longer side is ``max_side`` (area filter)."""
+    c, h, w = image.shape
+    s = max_side / max(h, w)
+    nh, nw = max(int(round(h * s)), 1), max(int(round(w * s)), 1)
+    arr = image.permute(1, 2, 0).numpy()
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
+    out = cv2.resize(arr, (nw, nh), interpolation=interp)
+    if out.ndim == 2:
+        out = out[..., None]
+    return torch.from_numpy(np.ascontiguousarray(out)).permute(2, 0, 1).contiguous()

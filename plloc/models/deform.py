@@ -1,0 +1,62 @@
+"""Deformable 3x3 convolution (DCNv1, no modulation) built on ``grid_sample``.
+
+The offset layout follows torchvision's ``deform_conv2d``: for tap ``k`` of the 3x3
+kernel (row-major), channel ``2k`` is the vertical offset ``dy`` and ``2k + 1`` the
+horizontal offset ``dx``. Samples outside the input read as zero, and bilinear
+interpolation uses integer pixel centres (``align_corners=True``), which reproduces
+torchvision's behaviour without depending on it.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def deform_conv3x3(x: torch.Tensor, offset: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """3x3 deformable convolution, stride 1, padding 1, no bias.
+
+    Args:
+        x: input, B x C x H x W.
+        offset: B x 18 x H x W, (dy, dx) per tap, taps in row-major order.
+        weight: Cout x C x 3 x 3.
+
+    Returns:
+        B x Cout x H x W.
+    """
+    b, c, h, w = x.shape
+    dtype = x.dtype
+    off = offset.to(dtype).view(b, 9, 2, h, w)
+    ys = torch.arange(h, device=x.device, dtype=dtype).view(1, 1, h, 1)
+    xs = torch.arange(w, device=x.device, dtype=dtype).view(1, 1, 1, w)
+    k = torch.arange(9, device=x.device)
+    ky = (k // 3 - 1).to(dtype).view(1, 9, 1, 1)
+    kx = (k % 3 - 1).to(dtype).view(1, 9, 1, 1)
+    py = ys + ky + off[:, :, 0]  # B x 9 x H x W
+    px = xs + kx + off[:, :, 1]
+    # normalise to [-1, 1] with align_corners=True semantics
+    gx = px * (2.0 / max(w - 1, 1)) - 1.0
+    gy = py * (2.0 / max(h - 1, 1)) - 1.0
+    grid = torch.stack([gx, gy], dim=-1).reshape(b, 9 * h, w, 2)
+    sampled = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    # B x C x (9H) x W -> B x (C*9) x H x W, matching weight.view(Cout, C*9)
+    sampled = sampled.view(b, c * 9, h, w)
+    return F.conv2d(sampled, weight.reshape(weight.shape[0], c * 9, 1, 1).to(sampled.dtype))
+
+
+class DeformConv3x3(nn.Module):
+    """Offset predictor + deformable 3x3 convolution (module names match UPAL/ALIKED)."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.offset_conv = nn.Conv2d(in_channels, 18, 3, padding=1, bias=True)
+        self.regular_conv = nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False)
+        nn.init.zeros_(self.offset_conv.weight)
+        nn.init.zeros_(self.offset_conv.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[-2:]
+        max_offset = max(h, w) / 4.0
+        offset = self.offset_conv(x).clamp(-max_offset, max_offset)
+        return deform_conv3x3(x, offset, self.regular_conv.weight)

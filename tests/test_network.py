@@ -1,0 +1,156 @@
+import numpy as np
+import pytest
+import torch
+
+import plloc
+from plloc.models.deform import deform_conv3x3
+from plloc.models.upal import UPAL, bilinear_sample, dkd
+from plloc.models.weights import build_from_state_dict, load_network
+
+from .conftest import shared_path
+
+
+def test_parameter_count():
+    assert sum(p.numel() for p in UPAL().parameters()) == 788_397
+
+
+def _deform_reference(x, offset, weight):
+    """Brute-force DCNv1: loop over output pixels and taps, bilinear with zeros outside."""
+    _, c, h, w = x.shape
+    out = torch.zeros(weight.shape[0], h, w, dtype=torch.float64)
+    img = x[0].double()
+
+    def sample(y, xx):
+        y0, x0 = int(np.floor(y)), int(np.floor(xx))
+        v = torch.zeros(c, dtype=torch.float64)
+        for yy in (y0, y0 + 1):
+            for xc in (x0, x0 + 1):
+                if 0 <= yy < h and 0 <= xc < w:
+                    v += img[:, yy, xc] * (1 - abs(y - yy)) * (1 - abs(xx - xc))
+        return v
+
+    for i in range(h):
+        for j in range(w):
+            for k in range(9):
+                dy, dx = offset[0, 2 * k, i, j].item(), offset[0, 2 * k + 1, i, j].item()
+                v = sample(i + k // 3 - 1 + dy, j + k % 3 - 1 + dx)
+                out[:, i, j] += weight[:, :, k // 3, k % 3].double() @ v
+    return out
+
+
+def test_deform_conv_matches_brute_force():
+    x = torch.randn(1, 3, 6, 7)
+    offset = torch.randn(1, 18, 6, 7) * 1.5
+    weight = torch.randn(4, 3, 3, 3)
+    got = deform_conv3x3(x, offset, weight)[0].double()
+    assert torch.allclose(got, _deform_reference(x, offset, weight), atol=1e-4)
+    # zero offsets reduce to a plain convolution
+    plain = torch.nn.functional.conv2d(x, weight, padding=1)
+    assert torch.allclose(deform_conv3x3(x, torch.zeros_like(offset), weight), plain, atol=1e-5)
+
+
+def test_bilinear_sample_matches_grid_sample():
+    feats = torch.randn(5, 9, 11)
+    pts = torch.tensor([[0.0, 0.0], [10.0, 8.0], [3.3, 4.7], [-0.5, 2.0], [10.6, 8.9], [-3.0, -3.0]])
+    grid = (2 * pts / torch.tensor([10.0, 8.0]) - 1).view(1, 1, -1, 2)
+    ref = torch.nn.functional.grid_sample(feats[None], grid, align_corners=True)[0, :, 0].T
+    assert torch.allclose(bilinear_sample(feats, pts), ref, atol=1e-5)
+
+
+def test_dkd_finds_peaks_with_subpixel_offset():
+    heat = torch.zeros(1, 40, 50)
+    heat[0, 10, 20] = 1.0
+    heat[0, 10, 21] = 0.9  # softmax weights: 1, exp(-0.1 / 0.1) and exp(-1 / 0.1) for 47 zeros
+    heat[0, 30, 35] = 0.8
+    kpts, scores, _ = dkd(heat, max_keypoints=10, radius=3)
+    assert len(kpts) == 2
+    # the zero cells' dx sum to -1 (a symmetric window minus the cell at dx = +1)
+    shift = (np.exp(-1) - np.exp(-10)) / (1 + np.exp(-1) + 47 * np.exp(-10))
+    assert torch.allclose(kpts[0], torch.tensor([20 + shift, 10.0], dtype=torch.float32), atol=1e-4)
+    assert torch.allclose(kpts[1], torch.tensor([35.0, 30.0]), atol=1e-3)
+    assert scores[1] == pytest.approx(0.8, abs=1e-5)
+
+
+def test_official_upal_layout_loads(tmp_path):
+    net = UPAL()
+    sd = {"module.extractor." + k: v for k, v in net.state_dict().items()}
+    sd["module.matcher.something"] = torch.zeros(1)  # dropped: not under extractor.
+    path = tmp_path / "upal.tar"
+    torch.save({"model": sd, "epoch": 3}, path)
+    loaded, kind, _ = load_network(path)
+    assert kind == "upal" and loaded.has_distance_field
+    for k, v in net.state_dict().items():
+        assert torch.equal(loaded.state_dict()[k], v)
+
+
+def test_mismatched_checkpoint_names_keys(tmp_path):
+    sd = UPAL().state_dict()
+    del sd["encoder_backbone.conv4.weight"]
+    sd["encoder_backbone.bogus"] = torch.zeros(1)
+    with pytest.raises(ValueError, match=r"missing keys \['encoder_backbone.conv4.weight'\].*unexpected"):
+        build_from_state_dict(sd)
+    path = tmp_path / "junk.pt"
+    torch.save({"foo": torch.zeros(2)}, path)
+    with pytest.raises(ValueError, match="not a UPAL/ALIKED/plloc checkpoint"):
+        load_network(path)
+    (tmp_path / "text.pt").write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="Cannot read checkpoint"):
+        load_network(tmp_path / "text.pt")
+
+
+@pytest.mark.parametrize("name,samples", [("aliked-n16.pth", 16), ("aliked-n32.pth", 32)])
+def test_aliked_checkpoints_load(name, samples):
+    net, kind, _ = load_network(shared_path("teachers", name))
+    assert kind == "aliked" and not net.has_distance_field
+    assert net.descriptor_branch.num_samples == samples
+
+
+def test_extract_outputs_random_weights(random_checkpoint):
+    from plloc.sample import sample_image
+
+    model = plloc.load_model(random_checkpoint, device="cpu", precision="fp32", max_keypoints=300)
+    img = sample_image(320, 240)
+    f = model.extract(img)
+    assert f.image_size == (320, 240)
+    assert f.keypoints.shape == (300, 2) and f.keypoints.dtype == np.float32
+    assert f.descriptors.shape == (300, 128)
+    assert np.allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-4)
+    assert (f.keypoints >= 0).all() and (f.keypoints[:, 0] <= 320).all() and (f.keypoints[:, 1] <= 240).all()
+    assert (
+        f.distance_field.shape == (240, 320)
+        and (f.distance_field > 0).all()
+        and (f.distance_field <= 5).all()
+    )
+    assert f.lines.shape[1:] == (2, 2) and f.line_descriptors.shape == (len(f.lines), 2, 128)
+    # resizing maps coordinates back to the original image
+    g = model.extract(img, resize=160)
+    assert g.image_size == (320, 240)
+    assert g.keypoints[:, 0].max() > 200 and g.keypoints[:, 1].max() > 150
+
+
+def test_extract_edge_cases(random_checkpoint):
+    model = plloc.load_model(random_checkpoint, device="cpu", precision="fp32", max_keypoints=50)
+    blank = model.extract(np.zeros((64, 64, 3), np.uint8))
+    assert len(blank.lines) == 0 and blank.descriptors.shape[1] == 128
+    with pytest.warns(UserWarning, match="too small"):
+        tiny = model.extract(np.zeros((5, 5), np.uint8))
+    assert len(tiny) == 0 and tiny.image_size == (5, 5)
+    rng = np.random.default_rng(0)
+    rgba = rng.integers(0, 255, (48, 40, 4), dtype=np.uint8)
+    assert model.extract(rgba).image_size == (40, 48)
+    deep = (rng.random((48, 40)) * 65535).astype(np.uint16)
+    assert model.extract(deep).image_size == (40, 48)
+    with pytest.raises(ValueError, match="NaN"):
+        model.extract(np.full((32, 32), np.nan, np.float32))
+    with pytest.raises(ValueError, match="Unsupported image shape"):
+        model.extract(np.zeros((4, 32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match="Unknown extractor option"):
+        plloc.load_model(random_checkpoint, max_keypoint=3)
+
+
+def test_missing_embedded_weights_is_a_clear_error(monkeypatch, tmp_path):
+    from plloc.models import weights
+
+    monkeypatch.setattr(weights, "EMBEDDED_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="Pass weights explicitly"):
+        plloc.load_model(None)
