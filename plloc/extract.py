@@ -38,28 +38,35 @@ def list_image_files(image_dir: str | Path) -> list[str]:
     return names
 
 
+def _try_open(partial: Path) -> h5py.File | None:
+    try:
+        return h5py.File(partial, "a")
+    except OSError:
+        logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
+        partial.unlink()
+        return None
+
+
 def _open_resumable(output: Path, partial: Path, config: dict, overwrite: bool) -> h5py.File:
+    """Open the file to append to: the partial file of a killed run, else a copy of the
+    finished output, else a new file."""
     if overwrite:
         partial.unlink(missing_ok=True)
-    elif not partial.exists() and output.exists():
+    h5 = _try_open(partial) if partial.exists() else None
+    if h5 is None and output.exists() and not overwrite:
         shutil.copyfile(output, partial)
-    if partial.exists():
-        try:
-            h5 = h5py.File(partial, "a")
-        except OSError:
-            logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
+        h5 = _try_open(partial)
+    if h5 is not None:
+        stored = read_config(h5)
+        if stored is not None and stored != config:
+            h5.close()
             partial.unlink()
-        else:
-            stored = read_config(h5)
-            if stored is not None and stored != config:
-                h5.close()
-                partial.unlink()
-                raise ValueError(
-                    f"{output} was written with a different configuration; pass --overwrite "
-                    f"(overwrite=True) to recompute it, or choose another output.\n"
-                    f"stored: {stored}\ncurrent: {config}"
-                )
-            return h5
+            raise ValueError(
+                f"{output} was written with a different configuration; pass --overwrite "
+                f"(overwrite=True) to recompute it, or choose another output.\n"
+                f"stored: {stored}\ncurrent: {config}"
+            )
+        return h5
     h5 = h5py.File(partial, "w")
     write_header(h5, config)
     return h5

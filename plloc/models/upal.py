@@ -161,15 +161,17 @@ class SDDH(nn.Module):
         cy = corner[:, 1].clamp(max=max(h - 4, 0))
         rows = (cy[:, None] + ix[None]).clamp(max=h - 1)  # N x 3
         cols = (cx[:, None] + ix[None]).clamp(max=w - 1)
-        patch = feats[:, rows[:, :, None], cols[:, None, :]].float()  # C x N x 3 x 3
-        patch = patch.permute(1, 0, 2, 3)
+        # gather the 3x3 patches on the H*W x C view (contiguous rows for channels_last)
+        hwc = feats.permute(1, 2, 0).reshape(h * w, c)
+        flat = (rows[:, :, None] * w + cols[:, None, :]).reshape(-1)
+        patch = hwc[flat].float().view(n, 3, 3, c).permute(0, 3, 1, 2)  # N x C x 3 x 3
         offset = self.offset_conv(patch).clamp(-max_offset, max_offset)  # N x 2M x 1 x 1
         offset = offset.view(n, 2, self.num_samples).permute(0, 2, 1).float()  # N x M x (dx, dy)
         pos = (p[:, None, :] + offset).reshape(n * self.num_samples, 2)
         sampled = bilinear_sample(feats, pos)  # (N*M) x C
-        sampled = sampled.view(n, self.num_samples, c).permute(0, 2, 1)[..., None]  # N x C x M x 1
-        sampled = F.selu(self.sf_conv(sampled)).squeeze(-1)  # N x C x M
-        desc = torch.einsum("ncm,mcd->nd", sampled, self.agg_weights.float())
+        # sf_conv (1x1) and the aggregation einsum "ncm,mcd->nd" as two GEMMs
+        sampled = F.selu(sampled @ self.sf_conv.weight.view(c, c).float().T)
+        desc = sampled.view(n, self.num_samples * c) @ self.agg_weights.float().reshape(-1, c)
         return F.normalize(desc.float(), p=2, dim=1)
 
 
@@ -247,18 +249,21 @@ class UPAL(nn.Module):
         return DenseOutput(heatmap=heat, features=fn, distance_field=df)
 
 
+def _max_pool(x: torch.Tensor, radius: int) -> torch.Tensor:
+    # separable (2r+1)^2 max filter: same result as max_pool2d, ~3x cheaper on a CPU
+    k = 2 * radius + 1
+    x = F.max_pool2d(x, kernel_size=(1, k), stride=1, padding=(0, radius))
+    return F.max_pool2d(x, kernel_size=(k, 1), stride=1, padding=(radius, 0))
+
+
 def simple_nms(scores: torch.Tensor, radius: int) -> torch.Tensor:
     """SuperPoint-style non-maximum suppression on B x 1 x H x W scores."""
-
-    def max_pool(x: torch.Tensor) -> torch.Tensor:
-        return F.max_pool2d(x, kernel_size=2 * radius + 1, stride=1, padding=radius)
-
     zeros = torch.zeros_like(scores)
-    max_mask = scores == max_pool(scores)
+    max_mask = scores == _max_pool(scores, radius)
     for _ in range(2):
-        supp_mask = max_pool(max_mask.float()) > 0
+        supp_mask = _max_pool(max_mask.float(), radius) > 0
         supp_scores = torch.where(supp_mask, zeros, scores)
-        new_max = supp_scores == max_pool(supp_scores)
+        new_max = supp_scores == _max_pool(supp_scores, radius)
         max_mask = max_mask | (new_max & ~supp_mask)
     return torch.where(max_mask, scores, zeros)
 

@@ -1,0 +1,101 @@
+import json
+import subprocess
+import sys
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+import plloc
+from plloc import extract
+from plloc.sample import sample_image
+
+
+def plloc_cli(*args, check=True):
+    proc = subprocess.run([sys.executable, "-m", "plloc", *map(str, args)], capture_output=True, text=True)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"plloc {args} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture()
+def image_dir(tmp_path):
+    root = tmp_path / "images"
+    (root / "sub").mkdir(parents=True)
+    for i, name in enumerate(["a.png", "sub/b.jpg"]):
+        cv2.imwrite(str(root / name), sample_image(160, 120, seed=i))
+    (root / "notes.txt").write_text("not an image")
+    return root
+
+
+def test_extract_cli_layout_and_resume(image_dir, random_checkpoint, tmp_path):
+    out = tmp_path / "features.h5"
+    args = ["extract", image_dir, "-o", out, "--weights", random_checkpoint, "--max-keypoints", 64]
+    proc = plloc_cli(*args)
+    assert "Features written" in proc.stdout
+    with h5py.File(out, "r") as h5:
+        assert h5.attrs["schema_version"] == 1 and h5.attrs["plloc_version"] == plloc.__version__
+        assert json.loads(h5.attrs["config"])["extractor"]["max_keypoints"] == 64
+        grp = h5["sub/b.jpg"]
+        assert grp["keypoints"].shape == (64, 2) and grp["keypoints"].dtype == np.float32
+        assert grp["descriptors"].shape == (64, 128)
+        assert grp["lines"].shape[1:] == (2, 2)
+        assert grp["line_descriptors"].shape == (grp["lines"].shape[0], 2, 128)
+        assert tuple(grp.attrs["image_size"]) == (160, 120)
+    f = plloc.read_features(out, "a.png")
+    assert f.image_size == (160, 120) and len(f) == 64
+    assert not out.with_name(out.name + ".partial").exists()
+
+    # a rerun skips everything; a new image is added without recomputing the others
+    cv2.imwrite(str(image_dir / "c.png"), sample_image(160, 120, seed=5))
+    proc = plloc_cli(*args)
+    assert "1 images (2 already done)" in proc.stderr
+    # a killed run's corrupt partial file is discarded, the finished output is kept
+    out.with_name(out.name + ".partial").write_bytes(b"\x00garbage")
+    proc = plloc_cli(*args)
+    assert "0 images (3 already done)" in proc.stderr
+    # a different configuration is refused unless --overwrite
+    proc = plloc_cli(*args[:-1], 32, check=False)
+    assert proc.returncode == 2 and "different configuration" in proc.stderr
+    plloc_cli(*args[:-1], 32, "--overwrite")
+    assert len(plloc.read_features(out, "c.png")) == 32
+
+
+def test_extract_resumes_from_partial(image_dir, random_checkpoint, tmp_path):
+    model = plloc.load_model(random_checkpoint, device="cpu", max_keypoints=16)
+    out = tmp_path / "f.h5"
+    extract.run(model, image_dir, out, names=["a.png"])
+    out.rename(out.with_name(out.name + ".partial"))  # as if killed after the first image
+    seen = []
+    orig = model.extract
+    model.extract = lambda img, **kw: seen.append(img.shape) or orig(img, **kw)
+    extract.run(model, image_dir, out)
+    assert len(seen) == 1  # only sub/b.jpg was extracted
+    with h5py.File(out, "r") as h5:
+        assert set(plloc.io.list_images(h5)) == {"a.png", "sub/b.jpg"}
+
+
+def test_cli_errors(tmp_path, random_checkpoint):
+    proc = plloc_cli("extract", tmp_path / "nope", "-o", tmp_path / "f.h5", "--weights", random_checkpoint, check=False)
+    assert proc.returncode == 2 and "Image folder not found" in proc.stderr
+    (tmp_path / "empty").mkdir()
+    proc = plloc_cli("extract", tmp_path / "empty", "-o", tmp_path / "f.h5", "--weights", random_checkpoint, check=False)
+    assert proc.returncode == 2 and "No images" in proc.stderr
+    proc = plloc_cli("extract", tmp_path, "-o", tmp_path / "f.h5", "--weights", tmp_path / "missing.pt", check=False)
+    assert proc.returncode == 2 and "Weights file not found" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    with pytest.raises(KeyError, match="No features for image 'zzz'"):
+        out = tmp_path / "g.h5"
+        cv2.imwrite(str(tmp_path / "empty" / "x.png"), sample_image(64, 64))
+        extract.run(plloc.load_model(random_checkpoint, max_keypoints=8), tmp_path / "empty", out)
+        plloc.read_features(out, "zzz")
+
+
+def test_sample_and_lines_commands(tmp_path):
+    img = tmp_path / "s.png"
+    plloc_cli("sample", "-o", img)
+    proc = plloc_cli("lines", img, "-o", tmp_path / "lines.png")
+    n = int(proc.stdout.split()[0])
+    assert n > 20
+    assert cv2.imread(str(tmp_path / "lines.png")).shape == (480, 640, 3)
