@@ -61,7 +61,9 @@ class SyntheticDFNet(UPAL):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE)
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
@@ -108,10 +110,19 @@ def main() -> None:
     model = Extractor(full_net, device="cpu")
     t_full = timeit(lambda: model.extract(sq), args.repeats)
     f = model.extract(sq)
-    rows.append(("full extraction 800x800", t_full, f"{len(f.keypoints)} kpts, {len(f.lines)} lines, bf16={model.use_bf16}"))
+    rows.append(
+        (
+            "full extraction 800x800",
+            t_full,
+            f"{len(f.keypoints)} kpts, {len(f.lines)} lines, bf16={model.use_bf16}",
+        )
+    )
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"\nplloc extraction benchmark: {source} at {w}x{h}, {torch.get_num_threads()} threads, median of {args.repeats}\n")
+    print(
+        f"\nplloc extraction benchmark: {source} at {w}x{h}, "
+        f"{torch.get_num_threads()} threads, median of {args.repeats}\n"
+    )
     print(f"| {'step':<34} | {'ms':>8} | {'x OpenCV LSD':>12} | notes")
     print(f"|{'-' * 36}|{'-' * 10}|{'-' * 14}|------")
     for name, ms, note in rows:

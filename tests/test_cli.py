@@ -77,12 +77,18 @@ def test_extract_resumes_from_partial(image_dir, random_checkpoint, tmp_path):
 
 
 def test_cli_errors(tmp_path, random_checkpoint):
-    proc = plloc_cli("extract", tmp_path / "nope", "-o", tmp_path / "f.h5", "--weights", random_checkpoint, check=False)
+    proc = plloc_cli(
+        "extract", tmp_path / "nope", "-o", tmp_path / "f.h5", "--weights", random_checkpoint, check=False
+    )
     assert proc.returncode == 2 and "Image folder not found" in proc.stderr
     (tmp_path / "empty").mkdir()
-    proc = plloc_cli("extract", tmp_path / "empty", "-o", tmp_path / "f.h5", "--weights", random_checkpoint, check=False)
+    proc = plloc_cli(
+        "extract", tmp_path / "empty", "-o", tmp_path / "f.h5", "--weights", random_checkpoint, check=False
+    )
     assert proc.returncode == 2 and "No images" in proc.stderr
-    proc = plloc_cli("extract", tmp_path, "-o", tmp_path / "f.h5", "--weights", tmp_path / "missing.pt", check=False)
+    proc = plloc_cli(
+        "extract", tmp_path, "-o", tmp_path / "f.h5", "--weights", tmp_path / "missing.pt", check=False
+    )
     assert proc.returncode == 2 and "Weights file not found" in proc.stderr
     assert "Traceback" not in proc.stderr
     with pytest.raises(KeyError, match="No features for image 'zzz'"):
