@@ -20,11 +20,11 @@ import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 import torch
 
 from plloc.extractor import Extractor, cpu_supports_bf16
 from plloc.lines import detect_lines
+from plloc.lines import distance_field_from_segments as df_from_segments
 from plloc.models.upal import UPAL
 from plloc.sample import sample_image
 
@@ -39,14 +39,6 @@ def timeit(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t)
     return statistics.median(times) * 1e3
-
-
-def df_from_segments(shape, segments) -> np.ndarray:
-    mask = np.full(shape, 255, np.uint8)
-    for s in segments:
-        a, b = (tuple(int(v) for v in np.round(p)) for p in s)
-        cv2.line(mask, a, b, 0, 1)
-    return np.minimum(cv2.distanceTransform(mask, cv2.DIST_L2, 5), 5.0).astype(np.float32)
 
 
 class SyntheticDFNet(UPAL):

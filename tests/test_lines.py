@@ -5,6 +5,7 @@ import torch
 
 from plloc import detect_lines
 from plloc.image import read_image
+from plloc.lines import distance_field_from_segments
 
 from .conftest import recall, shared_path
 
@@ -46,19 +47,11 @@ def test_classical_agrees_with_opencv(name):
     assert recall(ours, ref) >= 0.90
 
 
-def _df_from_segments(shape, segments) -> np.ndarray:
-    mask = np.full(shape, 255, np.uint8)
-    for s in segments:
-        a, b = (tuple(int(v) for v in np.round(p)) for p in s)
-        cv2.line(mask, a, b, 0, 1)
-    return np.minimum(cv2.distanceTransform(mask, cv2.DIST_L2, 5), 5.0).astype(np.float32)
-
-
 @pytest.mark.parametrize("name", ["boat/img1.png", "graf/img1.png"])
 def test_df_mode_recovers_segments(name):
     img = cv2.imread(str(shared_path("homography", name)), cv2.IMREAD_GRAYSCALE)
     ref = _opencv(img)
-    df = _df_from_segments(img.shape, ref)
+    df = distance_field_from_segments(img.shape, ref)
     ours = detect_lines(img, torch.from_numpy(df))[0] - 0.5
     assert recall(ref, ours) >= 0.85
 

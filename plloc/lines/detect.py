@@ -248,6 +248,26 @@ def _df_mode(grey: torch.Tensor, distance_field: torch.Tensor, conf: LineConfig)
     return _finish(raw, lambda pts: pts + 1.0, conf)
 
 
+def distance_field_from_segments(
+    shape: tuple[int, int], segments: np.ndarray, radius: float = 5.0
+) -> np.ndarray:
+    """Distance (px) of every pixel centre to the nearest of the segments, clipped at radius.
+
+    Args:
+        shape: (H, W) of the image.
+        segments: L x 2 x 2 endpoints (x, y) in integer-centre pixels (OpenCV's convention;
+            subtract 0.5 from plloc's COLMAP coordinates).
+
+    Returns:
+        H x W float32 in [0, radius], rasterised with 1-px lines and an L2 distance transform.
+    """
+    mask = np.full(shape, 255, np.uint8)
+    for seg in np.asarray(segments, np.float64).reshape(-1, 2, 2):
+        a, b = (tuple(int(v) for v in np.round(p)) for p in seg)
+        cv2.line(mask, a, b, 0, 1)
+    return np.minimum(cv2.distanceTransform(mask, cv2.DIST_L2, 5), radius).astype(np.float32)
+
+
 def detect_lines(
     image: np.ndarray | torch.Tensor,
     distance_field: np.ndarray | torch.Tensor | None = None,
