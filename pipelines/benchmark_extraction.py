@@ -23,8 +23,7 @@ import cv2
 import torch
 
 from plloc.extractor import Extractor, cpu_supports_bf16
-from plloc.lines import detect_lines
-from plloc.lines import distance_field_from_segments as df_from_segments
+from plloc.lines import detect_lines, distance_field_from_segments
 from plloc.models.upal import UPAL
 from plloc.sample import sample_image
 
@@ -72,7 +71,7 @@ def main() -> None:
     h, w = grey.shape
     lsd = cv2.createLineSegmentDetector()
     cv_segments = lsd.detect(grey)[0].reshape(-1, 2, 2)
-    df = df_from_segments(grey.shape, cv_segments)
+    df = distance_field_from_segments(grey.shape, cv_segments)
     grey_t, df_t = torch.from_numpy(grey).float() / 255.0, torch.from_numpy(df)
 
     rows = []
@@ -98,7 +97,9 @@ def main() -> None:
     sq = cv2.resize(rgb, (800, 800), interpolation=cv2.INTER_AREA)
     sq_grey = cv2.cvtColor(sq, cv2.COLOR_RGB2GRAY)
     full_net = SyntheticDFNet().eval()
-    full_net.df = torch.from_numpy(df_from_segments(sq_grey.shape, lsd.detect(sq_grey)[0].reshape(-1, 2, 2)))
+    full_net.df = torch.from_numpy(
+        distance_field_from_segments(sq_grey.shape, lsd.detect(sq_grey)[0].reshape(-1, 2, 2))
+    )
     model = Extractor(full_net, device="cpu")
     t_full = timeit(lambda: model.extract(sq), args.repeats)
     f = model.extract(sq)

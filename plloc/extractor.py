@@ -174,8 +174,6 @@ class Extractor:
         heat = dense.heatmap[0].float()
 
         kpts, scores, _ = dkd(heat, max_keypoints, self.nms_radius, c.detection_threshold)
-        sddh = self.net.descriptor_branch
-        desc = sddh(feats, kpts) if len(kpts) else torch.zeros((0, feats.shape[0]))
 
         df = dense.distance_field
         line_conf = replace(self.line_config, min_length=c.min_line_length / max(sx, sy), max_lines=max_lines)
@@ -186,13 +184,12 @@ class Extractor:
             lines, lscores = detect_lines(to_grey_uint8(rgb), **line_conf.to_dict())
         if max_lines == 0:
             lines, lscores = lines[:0], lscores[:0]
-        if len(lines):
-            ends = torch.from_numpy(lines.reshape(-1, 2)).to(self.device) - 0.5
-            ends[:, 0].clamp_(0, w - 1)
-            ends[:, 1].clamp_(0, h - 1)
-            ldesc = sddh(feats, ends).view(len(lines), 2, -1)
-        else:
-            ldesc = torch.zeros((0, 2, feats.shape[0]))
+        ends = torch.from_numpy(lines.reshape(-1, 2)).to(self.device) - 0.5
+        ends[:, 0].clamp_(0, w - 1)
+        ends[:, 1].clamp_(0, h - 1)
+        # one SDDH pass for keypoints and line endpoints (each point is described alone)
+        all_desc = self.net.descriptor_branch(feats, torch.cat([kpts.float(), ends.float()]))
+        desc, ldesc = all_desc[: len(kpts)], all_desc[len(kpts) :].view(len(lines), 2, all_desc.shape[1])
 
         scale = np.array([sx, sy], np.float32)
         return Features(

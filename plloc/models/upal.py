@@ -111,10 +111,20 @@ def bilinear_sample(feats: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     float32.
     """
     c, h, w = feats.shape
-    hwc = feats.permute(1, 2, 0).reshape(h * w, c)
+    return _bilinear_gather(_hwc(feats), h, w, points)
+
+
+def _hwc(feats: torch.Tensor) -> torch.Tensor:
+    """C x H x W -> (H*W) x C: a view for channels_last maps, one copy otherwise."""
+    c, h, w = feats.shape
+    return feats.permute(1, 2, 0).reshape(h * w, c)
+
+
+def _bilinear_gather(hwc: torch.Tensor, h: int, w: int, points: torch.Tensor) -> torch.Tensor:
+    c = hwc.shape[1]
     x, y = points[:, 0].float(), points[:, 1].float()
     x0, y0 = x.floor(), y.floor()
-    out = torch.zeros((points.shape[0], c), dtype=torch.float32, device=feats.device)
+    out = torch.zeros((points.shape[0], c), dtype=torch.float32, device=hwc.device)
     for dx in (0, 1):
         for dy in (0, 1):
             xi, yi = x0 + dx, y0 + dy
@@ -152,7 +162,7 @@ class SDDH(nn.Module):
         c, h, w = feats.shape
         n = points.shape[0]
         if n == 0:
-            return feats.new_zeros((0, c))
+            return torch.zeros((0, c), device=feats.device)
         max_offset = max(h, w) / 4.0
         p = points.to(torch.float32)
         ix = torch.arange(3, device=feats.device)
@@ -162,13 +172,13 @@ class SDDH(nn.Module):
         rows = (cy[:, None] + ix[None]).clamp(max=h - 1)  # N x 3
         cols = (cx[:, None] + ix[None]).clamp(max=w - 1)
         # gather the 3x3 patches on the H*W x C view (contiguous rows for channels_last)
-        hwc = feats.permute(1, 2, 0).reshape(h * w, c)
+        hwc = _hwc(feats)
         flat = (rows[:, :, None] * w + cols[:, None, :]).reshape(-1)
         patch = hwc[flat].float().view(n, 3, 3, c).permute(0, 3, 1, 2)  # N x C x 3 x 3
         offset = self.offset_conv(patch).clamp(-max_offset, max_offset)  # N x 2M x 1 x 1
         offset = offset.view(n, 2, self.num_samples).permute(0, 2, 1).float()  # N x M x (dx, dy)
         pos = (p[:, None, :] + offset).reshape(n * self.num_samples, 2)
-        sampled = bilinear_sample(feats, pos)  # (N*M) x C
+        sampled = _bilinear_gather(hwc, h, w, pos)  # (N*M) x C
         # sf_conv (1x1) and the aggregation einsum "ncm,mcd->nd" as two GEMMs
         sampled = F.selu(sampled @ self.sf_conv.weight.view(c, c).float().T)
         desc = sampled.view(n, self.num_samples * c) @ self.agg_weights.float().reshape(-1, c)
