@@ -66,6 +66,101 @@ def _cmd_lines(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_match(args: argparse.Namespace) -> int:
+    from . import match
+    from .pairs import exhaustive_pairs, read_pairs
+
+    if (args.pairs is None) == (not args.exhaustive):
+        raise ValueError("Give exactly one of --pairs FILE or --exhaustive.")
+    if args.exhaustive:
+        import h5py
+
+        from .io import list_images
+
+        if not Path(args.features).is_file():
+            raise FileNotFoundError(f"Features file not found: {args.features}. Run `plloc extract` first.")
+        with h5py.File(args.features, "r") as h5:
+            pairs = exhaustive_pairs(list_images(h5))
+    else:
+        pairs = read_pairs(args.pairs)
+    lines = {"method": args.line_method}
+    conf = match.MatchConfig.from_dict({"ratio": args.ratio, "guided": args.guided, "lines": lines})
+    out = match.run(args.features, pairs, args.output, conf, overwrite=args.overwrite)
+    print(f"{len(pairs)} pairs matched into {out}")
+    return 0
+
+
+def _cmd_pairs(args: argparse.Namespace) -> int:
+    from .pairs import exhaustive_pairs, pose_pairs, write_pairs
+
+    if args.model:
+        import pycolmap
+
+        if not Path(args.model).is_dir():
+            raise FileNotFoundError(f"COLMAP model folder not found: {args.model}.")
+        rec = pycolmap.Reconstruction(args.model)
+        poses = {im.name: im.cam_from_world().matrix() for im in rec.images.values()}
+        pairs = pose_pairs(poses, args.num_neighbors, args.max_angle)
+    else:
+        from .extract import list_image_files
+
+        pairs = exhaustive_pairs(list_image_files(args.image_dir))
+    write_pairs(args.output, pairs)
+    print(f"{len(pairs)} pairs written to {args.output}")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .image import read_image
+    from .io import read_features, read_matches
+    from .viz import draw_features, draw_matches, save_png
+
+    root = Path(args.image_dir)
+    if len(args.names) == 1:
+        name = args.names[0]
+        canvas = draw_features(read_image(root / name), read_features(args.features, name))
+    elif len(args.names) == 2:
+        if not args.matches:
+            raise ValueError("Showing a pair needs --matches matches.h5.")
+        a, b = args.names
+        H = None
+        if args.homography:
+            from .evaluation import load_oxford_homography
+
+            H = load_oxford_homography(args.homography)
+        canvas = draw_matches(
+            read_image(root / a),
+            read_image(root / b),
+            read_features(args.features, a),
+            read_features(args.features, b),
+            read_matches(args.matches, a, b),
+            H=None if H is None else np.asarray(H),
+        )
+    else:
+        raise ValueError("Give one image name (features) or two (matches).")
+    print(f"Picture written to {save_png(args.output, canvas)}")
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .train.trainer import TrainConfig, train
+
+    conf = TrainConfig.from_file(args.config, steps=args.steps, device=args.device, out=args.out)
+    last = train(conf, max_minutes=args.max_minutes)
+    print(f"Checkpoint written to {last} (rerun the same command to resume)")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .train.trainer import export_weights
+
+    out = export_weights(args.checkpoint, args.output)
+    print(f"Weights written to {out} (fp16, checksum in {out.parent / 'SHA256SUMS'})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     d = ExtractorConfig()
     parser = argparse.ArgumentParser(
@@ -96,6 +191,54 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", default=None, help="PNG drawing of the segments")
     p.add_argument("--min-length", type=float, default=0.0)
     p.set_defaults(func=_cmd_lines)
+
+    p = sub.add_parser("pairs", help="write a pairs file (exhaustive, or from the poses of a COLMAP model)")
+    p.add_argument("-o", "--output", required=True, help="pairs.txt to write ('name0 name1' per line)")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--image-dir", help="exhaustive pairs of the images in this folder")
+    g.add_argument("--model", help="COLMAP model folder with known poses (covisibility by viewing direction)")
+    p.add_argument("--num-neighbors", type=int, default=10, help="with --model: nearest cameras per image")
+    p.add_argument(
+        "--max-angle", type=float, default=60.0, help="with --model: max viewing-angle difference (deg)"
+    )
+    p.set_defaults(func=_cmd_pairs)
+
+    p = sub.add_parser("match", help="match points and lines of image pairs (features.h5 -> matches.h5)")
+    p.add_argument("features", help="features.h5 from `plloc extract`")
+    p.add_argument("--pairs", default=None, help="pairs file, 'name0 name1' per line")
+    p.add_argument("--exhaustive", action="store_true", help="match every pair of images in features.h5")
+    p.add_argument("-o", "--output", required=True, help="matches.h5 to write")
+    p.add_argument("--ratio", type=float, default=None, help="point ratio test (default: plain mutual NN)")
+    p.add_argument("--line-method", default="sinkhorn", choices=["sinkhorn", "nn"])
+    p.add_argument(
+        "--guided", action="store_true", help="restrict line matches to the point matches' geometry"
+    )
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=_cmd_match)
+
+    p = sub.add_parser("show", help="draw one image's features or a pair's matches to PNG")
+    p.add_argument("names", nargs="+", help="image name(s) as stored in features.h5")
+    p.add_argument("--image-dir", required=True, help="folder the names are relative to")
+    p.add_argument("--features", required=True)
+    p.add_argument("--matches", default=None)
+    p.add_argument(
+        "--homography", default=None, help="GT homography file (Oxford, integer-centre) to colour matches"
+    )
+    p.add_argument("-o", "--output", required=True, help="PNG to write")
+    p.set_defaults(func=_cmd_show)
+
+    p = sub.add_parser("train", help="distil the UPAL network (resumes from <out>/last.pt)")
+    p.add_argument("config", help="JSON training config (see pipelines/train/cpu.json)")
+    p.add_argument("--steps", type=int, default=None, help="override the config's total steps")
+    p.add_argument("--out", default=None, help="override the config's output folder")
+    p.add_argument("--device", default=None, help="override the config's device (auto | cpu | cuda)")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this long")
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("export", help="write a training checkpoint as shippable fp16 weights")
+    p.add_argument("checkpoint")
+    p.add_argument("-o", "--output", required=True)
+    p.set_defaults(func=_cmd_export)
 
     p = sub.add_parser("sample", help="write a generated sample image (no download)")
     p.add_argument("-o", "--output", default="plloc_sample.png")

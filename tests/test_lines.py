@@ -91,3 +91,27 @@ def test_line_edge_cases(tmp_path):
         read_image(bad)
     with pytest.raises(FileNotFoundError):
         read_image(tmp_path / "missing.png")
+
+
+def test_fused_cpu_df_field_matches_tensor_ops():
+    """The CPU path (one numba pass) computes the same field and seeds as the tensor ops."""
+    import torch
+
+    from plloc.lines.detect import LineConfig, df_level_lines, df_level_lines_cpu
+    from plloc.sample import sample_image
+
+    grey = cv2.cvtColor(sample_image(200, 150, seed=3), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    rng = np.random.default_rng(0)
+    df = rng.uniform(0, 6, grey.shape).astype(np.float32)  # distinct values: no ties in the order
+    df[3, 4] = np.nan
+    conf = LineConfig()
+    ref = [t.numpy() for t in df_level_lines(torch.from_numpy(grey), torch.from_numpy(df), conf)]
+    got = df_level_lines_cpu(grey, df, conf)
+    for a, b in zip(ref[:3], got[:3], strict=True):
+        assert a.shape == b.shape and np.abs(a - b).max() < 1e-4
+    assert len(ref[3]) == len(got[3])
+    # same seeds; the order agrees up to the 4096 DF bins of the counting sort
+    assert set(map(tuple, ref[3])) == set(map(tuple, got[3]))
+    dc = ref[0]  # modgrad = r - DF: non-increasing along the visiting order
+    vals = dc[got[3][:, 1], got[3][:, 0]]
+    assert np.all(np.diff(vals) <= 5.0 / 4096 * 2 + 1e-6)

@@ -427,3 +427,83 @@ def pseudo_order(modgrad, uc, us, n_bins):
                 seeds[j, 1] = y
                 starts[b] += 1
     return seeds
+
+
+@njit(cache=True, nogil=True)
+def df_field(grey, dist, kernel, r, max_dist, min_grad, stride, fraction, n_bins):
+    """The fast LSD's level-line field and seeds in one CPU pass (the CPU twin of
+    ``detect.df_level_lines``' tensor ops).
+
+    grey: H x W float32 in [0, 255]; dist: H x W distance field (px, NaN allowed);
+    kernel: 1-D Gaussian taps (odd length) for the separable, replicate-border blur.
+    Returns modgrad, cos, sin ((H-1) x (W-1)) and seeds S x 2 (x, y): the ``fraction``
+    lowest-DF points of the stride grid with a defined angle, by increasing DF
+    (counting sort into n_bins bins over [0, max_dist]; ties in row-major order).
+    """
+    h, w = grey.shape
+    half = kernel.shape[0] // 2
+    tmp = np.empty((h, w), np.float32)
+    for y in range(h):
+        for x in range(w):
+            acc = 0.0
+            for i in range(-half, half + 1):
+                xx = min(max(x + i, 0), w - 1)
+                acc += kernel[i + half] * grey[y, xx]
+            tmp[y, x] = acc
+    g = np.empty((h, w), np.float32)
+    for y in range(h):
+        for x in range(w):
+            acc = 0.0
+            for i in range(-half, half + 1):
+                yy = min(max(y + i, 0), h - 1)
+                acc += kernel[i + half] * tmp[yy, x]
+            g[y, x] = acc
+    hh, ww = h - 1, w - 1
+    modgrad = np.zeros((hh, ww), np.float32)
+    uc = np.zeros((hh, ww), np.float32)
+    us = np.zeros((hh, ww), np.float32)
+    dcs = np.empty((hh, ww), np.float32)
+    min_g2 = 4.0 * min_grad * min_grad
+    for y in range(hh):
+        for x in range(ww):
+            s = 0.0
+            for dy in range(2):
+                for dx in range(2):
+                    v = dist[y + dy, x + dx]
+                    if not (v >= 0.0):  # NaN or negative
+                        v = r if v != v else 0.0
+                    s += min(v, r)
+            dc = 0.25 * s
+            dcs[y, x] = dc
+            modgrad[y, x] = max(r - dc, 0.0)
+            da = g[y + 1, x + 1] - g[y, x]
+            bc = g[y, x + 1] - g[y + 1, x]
+            gx, gy = da + bc, da - bc
+            n2 = gx * gx + gy * gy
+            if dc <= max_dist and n2 > min_g2:
+                inv = 1.0 / np.sqrt(max(n2, 1e-12))
+                uc[y, x] = -gy * inv
+                us[y, x] = gx * inv
+    gh = (hh + stride - 1) // stride
+    gw = (ww + stride - 1) // stride
+    k = max(int(fraction * gh * gw), 1)
+    counts = np.zeros(n_bins + 1, np.int64)
+    coef = n_bins / max_dist if max_dist > 0 else 0.0
+    for y in range(0, hh, stride):
+        for x in range(0, ww, stride):
+            if uc[y, x] != 0.0 or us[y, x] != 0.0:
+                counts[min(int(dcs[y, x] * coef), n_bins - 1) + 1] += 1
+    for i in range(1, n_bins + 1):
+        counts[i] += counts[i - 1]
+    total = min(k, counts[n_bins])
+    seeds = np.empty((total, 2), np.int64)
+    for y in range(0, hh, stride):
+        for x in range(0, ww, stride):
+            if uc[y, x] != 0.0 or us[y, x] != 0.0:
+                b = min(int(dcs[y, x] * coef), n_bins - 1)
+                j = counts[b]
+                counts[b] += 1
+                if j < total:
+                    seeds[j, 0] = x
+                    seeds[j, 1] = y
+    return modgrad, uc, us, seeds

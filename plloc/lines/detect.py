@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 
 from ..image import rgb_to_grey, to_float_rgb, to_grey_uint8
-from ._lsd_core import grow_segments, pseudo_order
+from ._lsd_core import df_field, grow_segments, pseudo_order
 
 logger = logging.getLogger(__name__)
 
@@ -184,10 +184,8 @@ def _gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     """
     if sigma <= 0:
         return x
-    half = max(int(math.ceil(3 * sigma)), 1)
-    t = torch.arange(-half, half + 1, dtype=torch.float64)
-    k = torch.exp(-0.5 * (t / sigma) ** 2)
-    k = (k / k.sum()).tolist()
+    k = _gaussian_taps(sigma).tolist()
+    half = len(k) // 2
     h, w = x.shape
     xp = F.pad(x[None, None], (half, half, 0, 0), mode="replicate")[0, 0]
     out = sum(k[i] * xp[:, i : i + w] for i in range(2 * half + 1))
@@ -230,16 +228,44 @@ def df_level_lines(grey: torch.Tensor, distance_field: torch.Tensor, conf: LineC
     return modgrad, uc, us, seeds
 
 
+def _gaussian_taps(sigma: float) -> np.ndarray:
+    if sigma <= 0:
+        return np.ones(1, np.float32)
+    half = max(int(math.ceil(3 * sigma)), 1)
+    t = np.arange(-half, half + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (t / sigma) ** 2)
+    return (k / k.sum()).astype(np.float32)
+
+
+def df_level_lines_cpu(grey: np.ndarray, distance_field: np.ndarray, conf: LineConfig):
+    """``df_level_lines`` for CPU inputs as one fused numba pass (same field; seeds
+    ordered by DF up to 1/4096 of ``df_max_distance``): no intermediate tensors."""
+    return df_field(
+        np.ascontiguousarray(grey, np.float32),
+        np.ascontiguousarray(distance_field, np.float32),
+        _gaussian_taps(conf.df_sigma),
+        float(conf.df_radius),
+        float(conf.df_max_distance),
+        float(conf.df_min_gradient),
+        int(conf.df_seed_stride),
+        float(conf.df_seed_fraction),
+        4096,
+    )
+
+
 def _df_mode(grey: torch.Tensor, distance_field: torch.Tensor, conf: LineConfig):
     h, w = grey.shape
     if h < 3 or w < 3:
         return _empty()
-    modgrad, uc, us, seeds = df_level_lines(grey, distance_field, conf)
+    if grey.device.type == "cpu" and distance_field.device.type == "cpu":
+        modgrad, uc, us, seeds = df_level_lines_cpu(grey.numpy(), distance_field.float().numpy(), conf)
+    else:  # tensor ops on the model's device; only the growing runs on the CPU
+        modgrad, uc, us, seeds = (t.cpu().numpy() for t in df_level_lines(grey, distance_field, conf))
     raw = _run_core(
-        modgrad.cpu().numpy(),
-        uc.cpu().numpy(),
-        us.cpu().numpy(),
-        seeds.cpu().numpy(),
+        modgrad,
+        uc,
+        us,
+        seeds,
         conf,
         conf.refine != "none",
         conf.df_validate,

@@ -1,0 +1,80 @@
+"""Image pairs to match: exhaustive, from a list file, or from known poses.
+
+A pair list file has one pair per line, ``name0 name1`` (whitespace separated; names
+are the image paths relative to the image folder, as stored in features.h5); blank
+lines and lines starting with ``#`` are ignored.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+from pathlib import Path
+
+import numpy as np
+
+
+def exhaustive_pairs(names: list[str]) -> list[tuple[str, str]]:
+    """Every unordered pair of distinct names, in sorted order."""
+    return list(combinations(sorted(names), 2))
+
+
+def read_pairs(path: str | Path) -> list[tuple[str, str]]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Pairs file not found: {path}.")
+    pairs = []
+    for k, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2:
+            raise ValueError(f"{path}:{k}: expected 'name0 name1', got {line!r}.")
+        pairs.append((parts[0], parts[1]))
+    return pairs
+
+
+def write_pairs(path: str | Path, pairs: list[tuple[str, str]]) -> None:
+    for a, b in pairs:
+        if any(c.isspace() for c in a + b):
+            raise ValueError(f"Image names with whitespace cannot go in a pairs file: {a!r}, {b!r}.")
+    Path(path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
+
+
+def pose_pairs(
+    cam_from_world: dict[str, np.ndarray],
+    num_neighbors: int = 10,
+    max_angle: float = 60.0,
+    min_baseline: float = 0.0,
+) -> list[tuple[str, str]]:
+    """Pairs from known poses: each image with its ``num_neighbors`` nearest cameras
+    (by camera-centre distance) whose viewing directions differ by at most ``max_angle``
+    degrees and whose centres are at least ``min_baseline`` apart.
+
+    Args:
+        cam_from_world: name -> 3x4 (or 4x4) [R | t] with x_cam = R X + t.
+
+    Returns:
+        unordered pairs (each once, names in sorted order).
+    """
+    names = sorted(cam_from_world)
+    if len(names) < 2:
+        return []
+    P = [np.asarray(cam_from_world[n], np.float64) for n in names]
+    for n, p in zip(names, P, strict=True):
+        if p.shape not in ((3, 4), (4, 4)):
+            raise ValueError(f"Pose of {n} must be 3x4 or 4x4 cam_from_world, got {p.shape}.")
+    R = np.stack([p[:3, :3] for p in P])
+    t = np.stack([p[:3, 3] for p in P])
+    centres = -np.einsum("nji,nj->ni", R, t)  # C = -R^T t
+    views = R[:, 2, :]  # optical axis (camera z) in world coordinates
+    dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    cos = np.clip(views @ views.T, -1, 1)
+    ok = (np.degrees(np.arccos(cos)) <= max_angle) & (dist >= min_baseline)
+    np.fill_diagonal(ok, False)
+    pairs = set()
+    for i in range(len(names)):
+        cand = np.flatnonzero(ok[i])
+        for j in cand[np.argsort(dist[i, cand])][:num_neighbors]:
+            pairs.add(tuple(sorted((names[i], names[j]))))
+    return sorted(pairs)

@@ -1,0 +1,74 @@
+"""Random homographies for homographic adaptation and training augmentation.
+
+All matrices map *integer-centre* pixel coordinates (OpenCV's convention, the one
+``cv2.warpPerspective`` uses) of a source image to those of a warped image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class HomographyParams:
+    """How far a random homography may move the corners of a source patch.
+
+    patch_ratio: side of the source patch as a fraction of the image's (before scaling).
+    scale_std: std of the log-normal-ish scale factor (N(1, scale_std), clipped).
+    max_rotation: rotation amplitude in radians (uniform in [-max, max]).
+    perspective: corner displacement amplitude as a fraction of the patch side.
+    """
+
+    patch_ratio: float = 0.85
+    scale_std: float = 0.1
+    max_rotation: float = 1.57
+    perspective: float = 0.2
+
+
+def sample_quad(
+    rng: np.random.Generator, src_hw: tuple[int, int], params: HomographyParams, tries: int = 50
+) -> np.ndarray:
+    """A random quadrilateral (4 x 2, x y, clockwise from top-left) inside the source image."""
+    h, w = src_hw
+    best = None
+    for i in range(tries):
+        shrink = 0.9**i  # fall back to smaller, milder quads when the draw leaves the image
+        side = params.patch_ratio * shrink
+        unit = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * side
+        unit = unit + rng.uniform(-1, 1, (4, 2)) * params.perspective * side * 0.5
+        scale = float(np.clip(rng.normal(1.0, params.scale_std), 0.6, 1.4))
+        ang = rng.uniform(-params.max_rotation, params.max_rotation) * shrink
+        rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+        pts = unit @ rot.T * scale * np.array([w, h]) / max(w, h) * min(w, h)
+        # translate to a random position keeping the quad inside [0, w-1] x [0, h-1]
+        lo = -pts.min(axis=0)
+        hi = np.array([w - 1, h - 1]) - pts.max(axis=0)
+        if np.all(hi >= lo):
+            return pts + rng.uniform(lo, hi)
+        best = pts
+    assert best is not None
+    return best - best.min(axis=0)
+
+
+def quad_to_rect(quad: np.ndarray, out_wh: tuple[int, int]) -> np.ndarray:
+    """Homography mapping the quad's corners onto the corners of an out_w x out_h image."""
+    ow, oh = out_wh
+    dst = np.array([[0, 0], [ow - 1, 0], [ow - 1, oh - 1], [0, oh - 1]], np.float32)
+    return cv2.getPerspectiveTransform(quad.astype(np.float32), dst).astype(np.float64)
+
+
+def random_homography(
+    rng: np.random.Generator, src_hw: tuple[int, int], out_wh: tuple[int, int], params: HomographyParams
+) -> np.ndarray:
+    return quad_to_rect(sample_quad(rng, src_hw, params), out_wh)
+
+
+def local_scale(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """sqrt(|det J|) of the homography at each point: how much it stretches distances."""
+    pts = np.asarray(pts, np.float64).reshape(-1, 2)
+    p = np.concatenate([pts, np.ones((len(pts), 1))], axis=1) @ H.T
+    z = p[:, 2]
+    return np.sqrt(np.abs(np.linalg.det(H)) / np.abs(z) ** 3)

@@ -1,0 +1,139 @@
+"""Distance-field pseudo ground truth by homographic adaptation (DeepLSD recipe).
+
+For each training image: N random homographies (index 0 = identity), warp the image,
+run plloc's classical LSD on the warp, map the segments back with H^-1, compute every
+pixel's exact distance to the nearest segment (clipped at r), mask pixels the warp did
+not see (eroded), and aggregate with a NaN-median across warps. The result is a H x W
+float field in pixels, NaN where no warp saw the pixel. Cached once in HDF5 (float16).
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numba
+import numpy as np
+from tqdm import tqdm
+
+from ..geometry import warp_points
+from ..image import read_image, to_grey_uint8
+from ..lines import detect_lines
+from .homography import HomographyParams, random_homography
+
+
+@numba.njit(cache=True, nogil=True)
+def segment_distance_field(h: int, w: int, segments: np.ndarray, radius: float) -> np.ndarray:
+    """Exact distance of each pixel centre to the nearest segment, clipped at radius.
+
+    segments: L x 4 (x0, y0, x1, y1) in integer-centre pixels.
+    """
+    out = np.full((h, w), radius, np.float32)
+    for i in range(segments.shape[0]):
+        x0, y0, x1, y1 = segments[i, 0], segments[i, 1], segments[i, 2], segments[i, 3]
+        dx, dy = x1 - x0, y1 - y0
+        ll = dx * dx + dy * dy
+        c0 = max(int(np.floor(min(x0, x1) - radius)), 0)
+        c1 = min(int(np.ceil(max(x0, x1) + radius)), w - 1)
+        r0 = max(int(np.floor(min(y0, y1) - radius)), 0)
+        r1 = min(int(np.ceil(max(y0, y1) + radius)), h - 1)
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                t = 0.0
+                if ll > 0:
+                    t = ((c - x0) * dx + (r - y0) * dy) / ll
+                    t = min(max(t, 0.0), 1.0)
+                ex, ey = c - (x0 + t * dx), r - (y0 + t * dy)
+                d = np.sqrt(ex * ex + ey * ey)
+                if d < out[r, c]:
+                    out[r, c] = d
+    return out
+
+
+@dataclass(frozen=True)
+class PseudoGTConfig:
+    num_warps: int = 32
+    radius: float = 5.0
+    erode: int = 3  # px eroded off each warp's valid area
+    min_length: float = 10.0  # LSD segments shorter than this (warped image px) are ignored
+    max_side: int = 640  # images are resized to this long side first (training resolution)
+    seed: int = 0
+
+
+def homographic_df(grey: np.ndarray, conf: PseudoGTConfig, rng: np.random.Generator) -> np.ndarray:
+    """NaN-median distance field of one grey uint8 image (H x W float32, NaN = unseen)."""
+    h, w = grey.shape
+    params = HomographyParams()
+    fields = np.full((conf.num_warps, h, w), np.nan, np.float32)
+    kernel = np.ones((2 * conf.erode + 1, 2 * conf.erode + 1), np.uint8)
+    for k in range(conf.num_warps):
+        H = np.eye(3) if k == 0 else random_homography(rng, (h, w), (w, h), params)
+        warped = grey if k == 0 else cv2.warpPerspective(grey, H, (w, h), flags=cv2.INTER_LINEAR)
+        lines, _ = detect_lines(warped, min_length=conf.min_length)
+        segs = lines.reshape(-1, 2) - 0.5  # COLMAP -> integer centres
+        if k:
+            segs = warp_points(np.linalg.inv(H), segs)
+        dist = segment_distance_field(h, w, segs.reshape(-1, 4).astype(np.float64), conf.radius)
+        if k:
+            seen = cv2.warpPerspective(
+                np.ones((h, w), np.uint8), np.linalg.inv(H), (w, h), flags=cv2.INTER_NEAREST
+            )
+            seen = cv2.erode(seen, kernel)
+            dist[seen == 0] = np.nan
+        fields[k] = dist
+    return np.nanmedian(fields, axis=0).astype(np.float32)
+
+
+def load_training_image(path: Path, max_side: int) -> np.ndarray:
+    """RGB uint8 at most max_side px on its long side (INTER_AREA)."""
+    img = read_image(path)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    h, w = img.shape[:2]
+    if max(h, w) > max_side:
+        s = max_side / max(h, w)
+        img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def _one(args) -> tuple[str, np.ndarray]:
+    name, path, conf, index = args
+    import warnings
+
+    warnings.filterwarnings("ignore")
+    rng = np.random.default_rng([conf.seed, index])
+    grey = to_grey_uint8(load_training_image(Path(path), conf.max_side))
+    return name, homographic_df(grey, conf, rng)
+
+
+def build_cache(
+    images: dict[str, Path], cache: str | Path, conf: PseudoGTConfig, workers: int | None = None
+) -> Path:
+    """Compute the pseudo-GT DF of every image into ``cache`` (HDF5, float16).
+
+    Resumable: results go to ``<cache>.partial`` and the file is renamed when complete;
+    a rerun skips the images already in the partial file.
+    """
+    from ..io import append_array, array_names
+
+    cache = Path(cache)
+    if cache.is_file() and set(images) <= set(array_names(cache)):
+        return cache
+    partial = cache.with_name(cache.name + ".partial")
+    if cache.is_file() and not partial.exists():
+        os.replace(cache, partial)  # a cache missing images: extend it
+    done = set(array_names(partial)) if partial.is_file() else set()
+    todo = [(n, str(p), conf, i) for i, (n, p) in enumerate(sorted(images.items())) if n not in done]
+    workers = workers or min(2, os.cpu_count() or 1)
+    bar = tqdm(total=len(images), initial=len(images) - len(todo), desc="pseudo-GT DF", unit="img")
+    if todo:
+        with ProcessPoolExecutor(workers) as pool:
+            for name, df in pool.map(_one, todo, chunksize=4):
+                append_array(partial, name, df.astype(np.float16), attrs={"num_warps": conf.num_warps})
+                bar.update()
+    bar.close()
+    os.replace(partial, cache)
+    return cache

@@ -1,0 +1,390 @@
+"""Distillation of the UPAL network from ALIKED teachers and a pseudo-GT distance field.
+
+Losses (upal-spec section A):
+* heatmap: weighted BCE -lambda*t*log(s+eps) - (1-t)*log(1-s+eps), lambda = 200, mean over
+  pixels; t = element-wise max of the teachers' score maps;
+* distance field: L1 between D_n = -log(D/r + 1e-6) of prediction and pseudo-GT on the
+  pixels where the pseudo-GT D < r (GT distances are floored at ``df_min`` px);
+* descriptors: L1 (summed over the 128 dims, mean over points) against the descriptor
+  teacher's SDDH descriptors at the student's top-k keypoints (detached).
+
+Runs on CPU (bf16 autocast) or CUDA; resumes from ``<out>/last.pt``; evaluates on held-out
+images (synthetic homography pairs, never the evaluation scenes) every ``eval_every`` steps.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..models.upal import DF_RADIUS, UPAL, dkd
+from ..models.weights import load_network, sha256
+from .homography import HomographyParams
+
+CHECKPOINT_VERSION = 1
+
+
+@dataclass
+class TrainConfig:
+    """Training options (a JSON file with any subset of these keys; paths relative to it)."""
+
+    images: list[str] = field(default_factory=lambda: ["../shared/data/train"])
+    holdout: list[str] = field(default_factory=lambda: ["bsds500/test/1"])  # name substrings
+    desc_teacher: str = "../shared/data/teachers/aliked-n32.pth"
+    heat_teachers: list[str] = field(
+        default_factory=lambda: [
+            "../shared/data/teachers/aliked-n32.pth",
+            "../shared/data/teachers/aliked-n16.pth",
+        ]
+    )
+    df_cache: str = "runs/df_cache.h5"
+    df_warps: int = 32
+    df_max_side: int = 640
+    df_min: float = 0.1
+    out: str = "runs/upal"
+    steps: int = 2000
+    batch_size: int = 4
+    crop: int = 256
+    lr: float = 1e-3
+    lr_min: float = 5e-5
+    warmup: int = 100
+    weight_decay: float = 0.0
+    lambda_bce: float = 200.0
+    w_heat: float = 1.0
+    w_df: float = 1.0
+    w_desc: float = 2.0
+    desc_keypoints: int = 1000
+    nms_radius: int = 2
+    max_rotation: float = 0.8
+    perspective: float = 0.2
+    patch_ratio: float = 0.8
+    scale_std: float = 0.15
+    eval_every: int = 100
+    ckpt_every: int = 50
+    seed: int = 0
+    device: str = "auto"
+    precision: str = "auto"  # auto: bf16 autocast where supported, fp32 otherwise
+    threads: int = 0  # torch CPU threads; 0 = torch's default
+
+    @classmethod
+    def from_file(cls, path: str | Path, **overrides) -> TrainConfig:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"Training config not found: {path}.")
+        try:
+            raw = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"Training config {path} is not valid JSON: {e}.") from None
+        raw.update({k: v for k, v in overrides.items() if v is not None})
+        conf = cls.from_dict(raw)
+        base = path.resolve().parent
+        rel = lambda p: str(p if Path(p).is_absolute() else (base / p).resolve())  # noqa: E731
+        conf.images = [rel(p) for p in conf.images]
+        conf.desc_teacher = rel(conf.desc_teacher)
+        conf.heat_teachers = [rel(p) for p in conf.heat_teachers]
+        conf.df_cache, conf.out = rel(conf.df_cache), rel(conf.out)
+        return conf
+
+    @classmethod
+    def from_dict(cls, raw: dict) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        bad = sorted(set(raw) - known)
+        if bad:
+            raise ValueError(f"Unknown training option(s) {bad}. Known: {sorted(known)}.")
+        return cls(**raw)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _autocast(device: torch.device, precision: str):
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    if device.type == "cpu":
+        from ..extractor import cpu_supports_bf16
+
+        if precision == "auto" and not cpu_supports_bf16():
+            return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def lr_at(step: int, conf: TrainConfig) -> float:
+    if step < conf.warmup:
+        return conf.lr * (step + 1) / conf.warmup
+    t = min((step - conf.warmup) / max(conf.steps - conf.warmup, 1), 1.0)
+    return conf.lr_min + 0.5 * (conf.lr - conf.lr_min) * (1 + math.cos(math.pi * t))
+
+
+def weighted_bce(pred: torch.Tensor, target: torch.Tensor, lam: float, eps: float = 1e-6) -> torch.Tensor:
+    return (-lam * target * torch.log(pred + eps) - (1 - target) * torch.log(1 - pred + eps)).mean()
+
+
+def df_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, df_min: float) -> torch.Tensor:
+    mask = valid & (gt < DF_RADIUS)
+    if not mask.any():
+        return pred.sum() * 0
+    pn = -torch.log(pred / DF_RADIUS + 1e-6)
+    gn = -torch.log(gt.clamp(min=df_min) / DF_RADIUS + 1e-6)
+    return (pn - gn).abs()[mask].mean()
+
+
+def _load_teacher(path: str, device: torch.device) -> UPAL:
+    net, _, _ = load_network(path)
+    net = net.to(device).eval()
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net
+
+
+def _save(path: Path, obj: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    def __init__(self, conf: TrainConfig):
+        from ..io import read_arrays
+        from .data import TrainSet, find_images
+        from .pseudo_gt import PseudoGTConfig, build_cache, load_training_image
+
+        self.conf = conf
+        if conf.threads:
+            torch.set_num_threads(conf.threads)
+        self.device = _device(conf.device)
+        self.out = Path(conf.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        paths = find_images(conf.images)
+        pconf = PseudoGTConfig(num_warps=conf.df_warps, max_side=conf.df_max_side, seed=conf.seed)
+        build_cache(paths, conf.df_cache, pconf)
+        fields_ = read_arrays(conf.df_cache)
+        imgs = {n: load_training_image(p, conf.df_max_side) for n, p in paths.items()}
+        hold = {n for n in imgs if any(h in n for h in conf.holdout)}
+        if not hold or len(hold) == len(imgs):
+            raise ValueError(
+                f"holdout {conf.holdout} must select some but not all of the {len(imgs)} images."
+            )
+        self.train_set = TrainSet({n: v for n, v in imgs.items() if n not in hold}, fields_)
+        self.holdout = TrainSet({n: v for n, v in imgs.items() if n in hold}, fields_)
+        self.params = HomographyParams(conf.patch_ratio, conf.scale_std, conf.max_rotation, conf.perspective)
+
+        self.desc_teacher = _load_teacher(conf.desc_teacher, self.device)
+        self.heat_teachers = [
+            self.desc_teacher if Path(p) == Path(conf.desc_teacher) else _load_teacher(p, self.device)
+            for p in conf.heat_teachers
+        ]
+        torch.manual_seed(conf.seed)
+        self.net = UPAL().to(self.device)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+        self.step = 0
+        self.rng = np.random.default_rng(conf.seed)
+        self._resume()
+
+    # ---- checkpoints ----------------------------------------------------------------
+    def _state(self) -> dict:
+        return {
+            "plloc_checkpoint": CHECKPOINT_VERSION,
+            "model": self.net.state_dict(),
+            "config": {"train": asdict(self.conf), "step": self.step},
+            "train_state": {
+                "optimizer": self.opt.state_dict(),
+                "step": self.step,
+                "rng": json.dumps(self.rng.bit_generator.state),
+                "torch_rng": torch.get_rng_state(),
+            },
+        }
+
+    def _resume(self) -> None:
+        last = self.out / "last.pt"
+        if not last.is_file():
+            return
+        ckpt = torch.load(last, map_location="cpu", weights_only=True)
+        self.net.load_state_dict(ckpt["model"])
+        st = ckpt["train_state"]
+        self.opt.load_state_dict(st["optimizer"])
+        self.step = int(st["step"])
+        self.rng.bit_generator.state = json.loads(st["rng"])
+        torch.set_rng_state(st["torch_rng"])
+        tqdm.write(f"Resumed from {last} at step {self.step}.")
+
+    def save(self) -> None:
+        _save(self.out / "last.pt", self._state())
+
+    # ---- one step ---------------------------------------------------------------------
+    def _to_device(self, batch: dict) -> dict:
+        b = {k: v.to(self.device) for k, v in batch.items()}
+        if self.device.type == "cpu":
+            b["image"] = b["image"].contiguous(memory_format=torch.channels_last)
+        return b
+
+    @torch.no_grad()
+    def _teacher_targets(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        with _autocast(self.device, self.conf.precision):
+            heats, fn = [], None
+            for t in self.heat_teachers:
+                out = t.forward_dense(image)
+                heats.append(out.heatmap.float())
+                if t is self.desc_teacher:
+                    fn = out.features
+            if fn is None:
+                fn = self.desc_teacher.forward_dense(image).features
+        return torch.stack(heats).amax(0), fn
+
+    def losses(self, batch: dict) -> dict[str, torch.Tensor]:
+        conf = self.conf
+        image = batch["image"]
+        target, tfn = self._teacher_targets(image)
+        with _autocast(self.device, conf.precision):
+            out = self.net.forward_dense(image)
+            descs, tdescs = [], []
+            for b in range(image.shape[0]):
+                kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
+                descs.append(self.net.descriptor_branch(out.features[b], kpts))
+                with torch.no_grad():
+                    tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
+        heat = weighted_bce(out.heatmap.float(), target, conf.lambda_bce)
+        dfl = df_loss(out.distance_field.float(), batch["df"], batch["df_valid"], conf.df_min)
+        d, td = torch.cat(descs).float(), torch.cat(tdescs).float()
+        desc = (d - td).abs().sum(1).mean() if len(d) else heat * 0
+        total = conf.w_heat * heat + conf.w_df * dfl + conf.w_desc * desc
+        return {"total": total, "heat": heat, "df": dfl, "desc": desc}
+
+    # ---- evaluation -------------------------------------------------------------------
+    @torch.no_grad()
+    def evaluate(self, num_keypoints: int = 512) -> dict[str, float]:
+        """Held-out images: MMA@3px of student MNN matches on a fixed synthetic warp, DF L1."""
+        from .data import warp_sample
+
+        self.net.eval()
+        rng = np.random.default_rng(1234)
+        mma, dfs = [], []
+        for name in self.holdout.names:
+            img, df = self.holdout.images[name], self.holdout.fields[name].astype(np.float32)
+            x0, df0, v0, H = warp_sample(img, df, rng, self.conf.crop, self.params, augment=False)
+            x1, _, _, H1 = warp_sample(img, df, rng, self.conf.crop, self.params, augment=False)
+            H01 = H1 @ np.linalg.inv(H)
+            ims = torch.from_numpy(np.stack([x0, x1])).permute(0, 3, 1, 2).to(self.device)
+            with _autocast(self.device, self.conf.precision):
+                out = self.net.forward_dense(ims)
+                kd = []
+                for b in range(2):
+                    k, _, _ = dkd(out.heatmap[b].float(), num_keypoints, self.conf.nms_radius)
+                    kd.append((k.float(), self.net.descriptor_branch(out.features[b], k)))
+            (k0, d0), (k1, d1) = kd
+            if len(k0) and len(k1):
+                sim = d0 @ d1.T
+                n01, n10 = sim.argmax(1), sim.argmax(0)
+                i0 = torch.nonzero(n10[n01] == torch.arange(len(k0), device=sim.device))[:, 0]
+                p = k0[i0].cpu().numpy().astype(np.float64)
+                q = k1[n01[i0]].cpu().numpy()
+                ph = np.c_[p, np.ones(len(p))] @ H01.T
+                err = np.linalg.norm(ph[:, :2] / ph[:, 2:] - q, axis=1)
+                mma.append(float((err < 3).mean()) if len(err) else 0.0)
+            dfs.append(
+                float(
+                    df_loss(
+                        out.distance_field[:1].float(),
+                        torch.from_numpy(df0)[None, None].to(self.device),
+                        torch.from_numpy(v0)[None, None].to(self.device),
+                        self.conf.df_min,
+                    )
+                )
+            )
+        self.net.train()
+        return {"mma3": float(np.mean(mma)) if mma else 0.0, "df_l1": float(np.mean(dfs))}
+
+    # ---- loop ---------------------------------------------------------------------------
+    def train(self, max_minutes: float | None = None) -> Path:
+        conf = self.conf
+        self.net.train()
+        if self.device.type == "cpu":
+            self.net = self.net.to(memory_format=torch.channels_last)
+        log_path, eval_path = self.out / "log.csv", self.out / "eval.csv"
+        t_start = time.time()
+        bar = tqdm(total=conf.steps, initial=self.step, desc="train", unit="step")
+        while self.step < conf.steps:
+            for g in self.opt.param_groups:
+                g["lr"] = lr_at(self.step, conf)
+            batch = self._to_device(self.train_set.batch(self.rng, conf.batch_size, conf.crop, self.params))
+            t0 = time.time()
+            loss = self.losses(batch)
+            self.opt.zero_grad(set_to_none=True)
+            loss["total"].backward()
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), 10.0)
+            self.opt.step()
+            self.step += 1
+            vals = {k: v.item() for k, v in loss.items()}
+            _append_csv(
+                log_path,
+                {
+                    "step": self.step,
+                    "lr": lr_at(self.step - 1, conf),
+                    **vals,
+                    "sec": round(time.time() - t0, 3),
+                },
+            )
+            bar.set_postfix({k: f"{v:.3f}" for k, v in vals.items()})
+            bar.update()
+            if self.step % conf.ckpt_every == 0 or self.step == conf.steps:
+                self.save()
+            if self.step % conf.eval_every == 0 or self.step == conf.steps:
+                ev = self.evaluate()
+                _append_csv(
+                    eval_path, {"step": self.step, **ev, "wall_min": round((time.time() - t_start) / 60, 2)}
+                )
+                tqdm.write(f"step {self.step}: held-out MMA@3px {ev['mma3']:.3f}, DF L1 {ev['df_l1']:.3f}")
+            if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
+                self.save()
+                tqdm.write(f"Stopped after {max_minutes} min at step {self.step}; rerun to resume.")
+                break
+        bar.close()
+        self.save()
+        return self.out / "last.pt"
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.is_file()
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def train(conf: TrainConfig, max_minutes: float | None = None) -> Path:
+    return Trainer(conf).train(max_minutes)
+
+
+def export_weights(checkpoint: str | Path, output: str | Path, note: dict | None = None) -> Path:
+    """Write a shippable fp16 plloc checkpoint (model only) and its SHA256SUMS entry."""
+    checkpoint, output = Path(checkpoint), Path(output)
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"Checkpoint not found: {checkpoint}.")
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    if "model" not in ckpt:
+        raise ValueError(f"{checkpoint} is not a plloc training checkpoint (no 'model').")
+    sd = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    cfg = dict(ckpt.get("config", {}))
+    cfg.update(note or {})
+    output.parent.mkdir(parents=True, exist_ok=True)
+    _save(output, {"plloc_checkpoint": CHECKPOINT_VERSION, "model": sd, "config": cfg})
+    sums = output.parent / "SHA256SUMS"
+    lines = [
+        ln for ln in (sums.read_text().splitlines() if sums.is_file() else []) if not ln.endswith(output.name)
+    ]
+    lines.append(f"{sha256(output)}  {output.name}")
+    sums.write_text("\n".join(lines) + "\n")
+    return output

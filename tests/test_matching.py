@@ -1,0 +1,265 @@
+"""Point/line matchers, pairs, matches.h5, `plloc match` / `plloc show`, metrics."""
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from plloc import match as match_stage
+from plloc.evaluation import line_repeatability, pose_auc
+from plloc.geometry import orthogonal_distance, warp_points
+from plloc.io import list_pairs, read_matches, write_features, write_header
+from plloc.matching import (
+    guided_line_mask,
+    match_lines,
+    match_points,
+    match_points_batch,
+    sinkhorn_log,
+    two_view_geometry,
+)
+from plloc.pairs import exhaustive_pairs, pose_pairs, read_pairs, write_pairs
+from plloc.types import Features
+
+from .test_cli import plloc_cli
+
+
+def unit(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def noisy(d, rng, s=0.15):
+    return unit(d + s * rng.standard_normal(d.shape) / np.sqrt(d.shape[-1])).astype(np.float32)
+
+
+def naive_sinkhorn(scores, bin_score, iters):
+    m, n = scores.shape
+    z = torch.full((m + 1, n + 1), float(bin_score))
+    z[:m, :n] = scores
+    norm = -np.log(m + n)
+    log_mu = torch.tensor([norm] * m + [np.log(n) + norm], dtype=torch.float32)
+    log_nu = torch.tensor([norm] * n + [np.log(m) + norm], dtype=torch.float32)
+    u, v = torch.zeros(m + 1), torch.zeros(n + 1)
+    for _ in range(iters):
+        u = log_mu - torch.logsumexp(z + v[None], dim=1)
+        v = log_nu - torch.logsumexp(z + u[:, None], dim=0)
+    return z + u[:, None] + v[None] - norm
+
+
+def test_sinkhorn_matches_logsumexp_reference():
+    torch.manual_seed(0)
+    s = torch.rand(40, 55) * 2 - 1
+    for temp in (0.02, 0.1):
+        ref = naive_sinkhorn(s / temp, 0.5 / temp, 30)
+        got = sinkhorn_log(s / temp, 0.5 / temp, 30)
+        assert torch.allclose(got.exp(), ref.exp(), atol=1e-4)
+    # real rows are (near) stochastic after enough iterations
+    p = sinkhorn_log(s / 0.1, 5.0, 200).exp()
+    assert torch.allclose(p[:-1].sum(1), torch.ones(40), atol=1e-3)
+
+
+def test_point_mnn_recovers_permutation_and_filters():
+    rng = np.random.default_rng(0)
+    d0 = unit(rng.standard_normal((300, 128))).astype(np.float32)
+    perm = rng.permutation(300)
+    d1 = noisy(d0[perm], rng)
+    m, s = match_points(d0, d1)
+    assert m.dtype == np.int32 and m.shape[1] == 2 and len(m) >= 295
+    assert (perm[m[:, 1]] == m[:, 0]).all()
+    assert np.all(s > 0.9)
+    batch = match_points_batch(np.stack([d0, d0]), np.stack([d1, d0]))
+    assert (batch[0] == m).all() and (batch[1][:, 0] == batch[1][:, 1]).all() and len(batch[1]) == 300
+    m2, _ = match_points(d0, d1, min_similarity=1.01)
+    assert len(m2) == 0
+    with pytest.raises(ValueError, match="different sizes"):
+        match_points(d0, d1[:, :64])
+
+
+@pytest.mark.parametrize("method", ["sinkhorn", "nn"])
+def test_line_matcher_recovers_lines_and_flips(method):
+    rng = np.random.default_rng(1)
+    n = 200
+    d0 = unit(rng.standard_normal((n, 2, 128))).astype(np.float32)
+    perm = rng.permutation(n)
+    flip = rng.random(n) < 0.5
+    d1 = d0[perm].copy()
+    d1[flip] = d1[flip][:, ::-1]
+    d1 = noisy(d1, rng)
+    extra = unit(rng.standard_normal((50, 2, 128))).astype(np.float32)  # unmatched lines
+    d1 = np.concatenate([d1, extra])
+    m, s, f = match_lines(d0, d1, method=method)
+    assert m.dtype == np.int32 and len(m) >= 190
+    assert (m[:, 1] < n).all() and (perm[m[:, 1]] == m[:, 0]).all()
+    assert (f == flip[m[:, 1]]).all()
+    assert np.all(np.diff(s) <= 1e-6)  # sorted by score
+    # unmatched lines only: OT with the dustbin returns (almost) nothing
+    m_none, _, _ = match_lines(d0[:50], extra, method="sinkhorn")
+    assert len(m_none) <= 2 or method == "nn"
+    with pytest.raises(ValueError, match="L x 2 x D"):
+        match_lines(d0[:, 0], d1)
+    with pytest.raises(ValueError, match="Unknown line matcher option"):
+        match_lines(d0, d1, temprature=0.1)
+
+
+def test_guided_mask_rejects_inconsistent_pairs():
+    rng = np.random.default_rng(2)
+    H = np.array([[0.9, 0.1, 20], [-0.05, 1.1, -10], [1e-4, 2e-4, 1]])
+    segs0 = rng.uniform(20, 400, (100, 2, 2))
+    segs1 = warp_points(H, segs0)
+    kp0 = rng.uniform(0, 500, (200, 2))
+    kp1 = warp_points(H, kp0)
+    pm = np.stack([np.arange(200)] * 2, 1)
+    geom = two_view_geometry(kp0, kp1, pm)
+    assert geom[0] == "homography" and np.allclose(geom[1] / geom[1][2, 2], H, atol=1e-3)
+    mask = guided_line_mask(segs0, segs1, geom)
+    assert mask.diagonal().all() and mask.mean() < 0.1
+    # identical descriptors for every line: only the geometry can find the right pairs
+    d = np.repeat(unit(rng.standard_normal((1, 2, 128))), 100, 0).astype(np.float32)
+    d = noisy(d, rng, 0.05)
+    m, _, _ = match_lines(d, d[::-1].copy()[::-1].copy(), candidates=mask)
+    assert (m[:, 0] == m[:, 1]).mean() > 0.9
+
+
+def test_pairs_from_list_exhaustive_and_poses(tmp_path):
+    assert exhaustive_pairs(["c", "a", "b"]) == [("a", "b"), ("a", "c"), ("b", "c")]
+    p = tmp_path / "pairs.txt"
+    write_pairs(p, [("a.png", "b/c.png")])
+    p.write_text(p.read_text() + "\n# comment\n")
+    assert read_pairs(p) == [("a.png", "b/c.png")]
+    p.write_text("a.png\n")
+    with pytest.raises(ValueError, match="expected 'name0 name1'"):
+        read_pairs(p)
+    # cameras on a line looking along +z; one looks backwards
+    poses = {}
+    for i in range(5):
+        poses[f"{i}"] = np.c_[np.eye(3), [-i, 0, 0]]
+    poses["back"] = np.c_[np.diag([-1.0, 1, -1]), [0, 0, 0]]
+    pairs = pose_pairs(poses, num_neighbors=1, max_angle=30)
+    assert ("0", "1") in pairs and all("back" not in p for p in pairs)
+
+
+def random_features(rng, n=50, lines=20, size=(160, 120)):
+    return Features(
+        keypoints=rng.uniform(0, 100, (n, 2)).astype(np.float32),
+        keypoint_scores=rng.random(n).astype(np.float32),
+        descriptors=unit(rng.standard_normal((n, 128))).astype(np.float32),
+        lines=rng.uniform(0, 100, (lines, 2, 2)).astype(np.float32),
+        line_scores=rng.random(lines).astype(np.float32),
+        line_descriptors=unit(rng.standard_normal((lines, 2, 128))).astype(np.float32),
+        image_size=size,
+    )
+
+
+@pytest.fixture()
+def feature_file(tmp_path):
+    rng = np.random.default_rng(3)
+    path = tmp_path / "features.h5"
+    base = random_features(rng)
+    with h5py.File(path, "w") as h5:
+        write_header(h5, {"test": True})
+        for name in ["a.png", "sub/b.png", "c.png"]:
+            f = random_features(rng)
+            f.descriptors = noisy(base.descriptors, rng)
+            f.line_descriptors = noisy(base.line_descriptors, rng)
+            write_features(h5, name, f)
+    for name, seed in (("a.png", 0), ("sub/b.png", 1), ("c.png", 2)):
+        (tmp_path / "img" / name).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(
+            str(tmp_path / "img" / name),
+            (np.random.default_rng(seed).random((120, 160)) * 255).astype(np.uint8),
+        )
+    return path
+
+
+def test_match_stage_layout_resume_and_reverse(feature_file, tmp_path):
+    out = tmp_path / "matches.h5"
+    pairs = [("a.png", "sub/b.png"), ("c.png", "a.png")]
+    match_stage.run(feature_file, pairs, out)
+    with h5py.File(out, "r") as h5:
+        assert sorted(list_pairs(h5)) == sorted(pairs)
+        grp = h5["a.png/sub|b.png"]
+        assert grp["point_matches"].dtype == np.int32 and grp["point_matches"].shape[1] == 2
+        assert grp["line_flips"].dtype == bool
+    m = read_matches(out, "a.png", "sub/b.png")
+    r = read_matches(out, "sub/b.png", "a.png")
+    assert len(m["point_matches"]) >= 45 and len(m["line_matches"]) >= 15
+    assert (r["point_matches"] == m["point_matches"][:, ::-1]).all()
+    # a rerun with one more pair only matches the new one; the output stays complete
+    match_stage.run(feature_file, [*pairs, ("sub/b.png", "c.png")], out)
+    with h5py.File(out, "r") as h5:
+        assert len(list_pairs(h5)) == 3
+    assert not out.with_name(out.name + ".partial").exists()
+    with pytest.raises(KeyError, match="not in"):
+        match_stage.run(feature_file, [("a.png", "missing.png")], tmp_path / "x.h5")
+    with pytest.raises(KeyError, match="No matches"):
+        read_matches(out, "a.png", "nothing.png")
+
+
+def test_match_and_show_cli(feature_file, tmp_path):
+    out = tmp_path / "m.h5"
+    proc = plloc_cli("match", feature_file, "--exhaustive", "-o", out, "--guided")
+    assert "3 pairs matched" in proc.stdout
+    pic = tmp_path / "pair.png"
+    plloc_cli(
+        "show",
+        "a.png",
+        "sub/b.png",
+        "--image-dir",
+        tmp_path / "img",
+        "--features",
+        feature_file,
+        "--matches",
+        out,
+        "-o",
+        pic,
+    )
+    img = cv2.imread(str(pic))
+    assert img.shape == (240, 320, 3)
+    plloc_cli(
+        "show",
+        "c.png",
+        "--image-dir",
+        tmp_path / "img",
+        "--features",
+        feature_file,
+        "-o",
+        tmp_path / "one.png",
+    )
+    assert cv2.imread(str(tmp_path / "one.png")).shape == (120, 160, 3)
+    proc = plloc_cli("match", feature_file, "-o", out, check=False)
+    assert proc.returncode == 2 and "--pairs FILE or --exhaustive" in proc.stderr
+
+
+def test_metrics():
+    assert pose_auc([0.0, 0.0], [1, 5]) == pytest.approx([1.0, 1.0])
+    assert pose_auc([np.inf], [1]) == pytest.approx([0.0])
+    assert pose_auc([2.0], [4]) == pytest.approx([0.75])  # trapezoid over (0,0), (2,1), (4,1)
+    rng = np.random.default_rng(4)
+    segs = rng.uniform(10, 90, (30, 2, 2))
+    H = np.eye(3)
+    rep = line_repeatability(segs, segs, H, (100, 100), (100, 100))
+    assert rep["rep@1"] == 1.0 and rep["loc_error"] == pytest.approx(0.0, abs=1e-9)
+    shifted = segs + np.array([0.0, 2.0])
+    d = orthogonal_distance(segs[:1], shifted[:1])[0, 0]
+    assert 0 < d <= 2.0 + 1e-9
+    rep = line_repeatability(segs, shifted, H, (100, 100), (100, 100))
+    assert rep["rep@1"] < 0.5 and rep["rep@3"] > 0.9
+
+
+def test_boat_matching_bars():
+    """Issue bars with ALIKED-n16 endpoints + classical lines, boat 1->2 at 800 px."""
+    import plloc
+    from plloc.evaluation import line_match_errors, load_oxford_homography, point_errors
+
+    from .conftest import shared_path
+
+    root = shared_path("homography", "boat")
+    model = plloc.load_model(shared_path("teachers", "aliked-n16.pth"), device="cpu", resize=800)
+    ims = [cv2.cvtColor(cv2.imread(str(root / f"img{i}.png")), cv2.COLOR_BGR2RGB) for i in (1, 2)]
+    f0, f1 = (model.extract(im) for im in ims)
+    H = load_oxford_homography(root / "H1to2p")
+    m = match_stage.match_pair(f0, f1)
+    perr = point_errors(f0.keypoints, f1.keypoints, m["point_matches"], H)
+    assert (perr <= 3).mean() >= 0.85
+    lerr = line_match_errors(f0.lines, f1.lines, m["line_matches"], H)
+    assert len(lerr) >= 100 and (lerr[:100] <= 3).mean() >= 0.8

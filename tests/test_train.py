@@ -1,0 +1,140 @@
+"""Training pipeline: pseudo-GT DF, samples, losses, a tiny resumable run, export."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import plloc
+from plloc.models.upal import UPAL
+from plloc.sample import sample_image
+from plloc.train.data import warp_sample
+from plloc.train.homography import HomographyParams, sample_quad
+from plloc.train.pseudo_gt import PseudoGTConfig, homographic_df, segment_distance_field
+from plloc.train.trainer import TrainConfig, Trainer, df_loss, export_weights, weighted_bce
+
+
+def test_segment_distance_field_is_exact():
+    segs = np.array([[10.0, 10.0, 30.0, 10.0], [5.0, 25.0, 5.0, 35.0]])
+    df = segment_distance_field(40, 40, segs, 5.0)
+    ys, xs = np.mgrid[0:40, 0:40]
+    ref = np.full((40, 40), 5.0)
+    for x0, y0, x1, y1 in segs:
+        d = np.array([x1 - x0, y1 - y0])
+        t = np.clip(((xs - x0) * d[0] + (ys - y0) * d[1]) / (d @ d), 0, 1)
+        ref = np.minimum(ref, np.hypot(xs - (x0 + t * d[0]), ys - (y0 + t * d[1])))
+    assert np.allclose(df, ref, atol=1e-5)
+
+
+def test_homographic_df_finds_the_edges():
+    img = np.full((120, 160), 60, np.uint8)
+    cv2.rectangle(img, (40, 30), (120, 90), 200, -1)
+    df = homographic_df(img, PseudoGTConfig(num_warps=4), np.random.default_rng(0))
+    assert df.shape == img.shape
+    # the rectangle's edges are lines (small distance), its centre is far from any
+    assert df[30, 80] < 1.5 and df[90, 80] < 1.5 and df[60, 40] < 1.5 and df[60, 120] < 1.5
+    assert df[60, 80] == pytest.approx(5.0)
+
+
+def test_quads_stay_inside_and_samples_scale_the_df():
+    rng = np.random.default_rng(0)
+    params = HomographyParams(patch_ratio=0.8, max_rotation=0.8)
+    for _ in range(50):
+        q = sample_quad(rng, (100, 200), params)
+        assert (q >= -1e-6).all() and (q[:, 0] <= 199 + 1e-6).all() and (q[:, 1] <= 99 + 1e-6).all()
+    img = np.zeros((200, 200, 3), np.uint8)
+    df = np.full((200, 200), 2.0, np.float32)
+    x, d, valid, H = warp_sample(img, df, rng, 100, HomographyParams(0.9, 0.0, 0.0, 0.0), augment=False)
+    assert x.shape == (100, 100, 3) and valid.all()
+    # a 180 px patch (0.9 x 200) onto a 100 px crop shrinks distances by 99 / 179
+    assert np.allclose(d[5:-5, 5:-5], 2.0 * 99 / 179, atol=0.01)
+
+
+def test_losses():
+    pred = torch.full((1, 1, 4, 4), 0.5)
+    t = torch.zeros_like(pred)
+    assert float(weighted_bce(pred, t, 200.0)) == pytest.approx(np.log(2), rel=1e-4)
+    t[..., 0, 0] = 1
+    assert float(weighted_bce(pred, t, 200.0)) == pytest.approx(
+        (200 * np.log(2) + 15 * np.log(2)) / 16, rel=1e-4
+    )
+    gt = torch.full((1, 1, 4, 4), 5.0)
+    gt[..., 1, 1] = 1.0
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    p = torch.full_like(gt, 1.0)
+    assert float(df_loss(p, gt, valid, 0.1)) == pytest.approx(0.0, abs=1e-6)  # only the gt < 5 pixel counts
+    assert float(df_loss(torch.full_like(gt, 5.0), gt, valid, 0.1)) == pytest.approx(np.log(5), rel=1e-3)
+
+
+@pytest.fixture()
+def tiny_setup(tmp_path):
+    imgs = tmp_path / "images" / "set"
+    imgs.mkdir(parents=True)
+    for i in range(3):
+        cv2.imwrite(str(imgs / f"im{i}.png"), sample_image(128, 96, seed=i))
+    teachers = {}
+    for m in (32, 16):
+        torch.manual_seed(m)
+        net = UPAL(num_samples=m, with_distance_field=False)
+        teachers[m] = tmp_path / f"teacher{m}.pt"
+        torch.save({"plloc_checkpoint": 1, "model": net.state_dict(), "config": {}}, teachers[m])
+    conf = {
+        "images": [str(imgs)],
+        "holdout": ["im2"],
+        "desc_teacher": str(teachers[32]),
+        "heat_teachers": [str(teachers[32]), str(teachers[16])],
+        "df_cache": "run/df.h5",
+        "df_warps": 2,
+        "out": "run/out",
+        "steps": 2,
+        "batch_size": 2,
+        "crop": 64,
+        "warmup": 1,
+        "eval_every": 2,
+        "ckpt_every": 1,
+        "desc_keypoints": 32,
+    }
+    path = tmp_path / "train.json"
+    path.write_text(json.dumps(conf))
+    return path
+
+
+def test_tiny_training_run_resumes_and_exports(tiny_setup, tmp_path):
+    from .test_cli import plloc_cli
+
+    conf = TrainConfig.from_file(tiny_setup)
+    assert conf.out == str(tmp_path / "run" / "out")  # paths relative to the config file
+    proc = plloc_cli("train", tiny_setup)
+    assert "Checkpoint written" in proc.stdout
+    out = tmp_path / "run" / "out"
+    log = (out / "log.csv").read_text().splitlines()
+    assert len(log) == 3 and log[0].startswith("step,lr,total,heat,df,desc")
+    assert (out / "eval.csv").is_file()
+    # a second call resumes at step 2 and trains one more step
+    trainer = Trainer(TrainConfig.from_file(tiny_setup, steps=3))
+    assert trainer.step == 2
+    before = {k: v.clone() for k, v in trainer.net.state_dict().items()}
+    trainer.train()
+    assert trainer.step == 3
+    assert any(not torch.equal(before[k], v) for k, v in trainer.net.state_dict().items())
+    # export -> fp16 weights + checksum, loadable as a model with a DF head
+    w = export_weights(out / "last.pt", tmp_path / "weights" / "plloc_upal.pt")
+    assert w.stat().st_size < 2.5e6
+    sums = (w.parent / "SHA256SUMS").read_text()
+    assert sums.strip().endswith("plloc_upal.pt")
+    model = plloc.load_model(w, device="cpu", max_keypoints=16)
+    assert model.has_distance_field
+    feats = model.extract(sample_image(96, 64))
+    assert feats.distance_field.shape == (64, 96)
+
+
+def test_bad_training_config(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text('{"stepz": 3}')
+    with pytest.raises(ValueError, match="Unknown training option"):
+        TrainConfig.from_file(p)
+    p.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        TrainConfig.from_file(p)
