@@ -9,9 +9,12 @@ __version__ = "0.1.0"
 from .extractor import Extractor, ExtractorConfig, load_model
 from .io import read_features
 from .lines import LineConfig, detect_lines
+from .pose import PoseResult, estimate_pose
 from .types import Features
 
 __all__ = [
+    "PoseResult",
+    "estimate_pose",
     "Extractor",
     "ExtractorConfig",
     "Features",

@@ -144,6 +144,34 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_triangulate(args: argparse.Namespace) -> int:
+    from .extractor import load_model
+    from .mapping.triangulation import triangulate_scene
+
+    if args.dataset:
+        from .datasets import eth3d
+
+        if args.dataset != "eth3d" or not args.scene:
+            raise ValueError("--dataset supports 'eth3d' with --scene NAME.")
+        images, reference = eth3d.scene_paths(args.root, args.scene)
+    else:
+        if not (args.images and args.reference):
+            raise ValueError(
+                "Give --images DIR and --reference SPARSE_DIR (or --dataset eth3d --scene NAME)."
+            )
+        images, reference = args.images, args.reference
+    model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
+    res = triangulate_scene(
+        images, reference, args.output, model=model, num_neighbors=args.num_neighbors, lines=not args.no_lines
+    )
+    for k, v in res.summary().items():
+        print(f"{k:>32}: {v:.3f}" if isinstance(v, float) else f"{k:>32}: {v}")
+    print(f"Model written to {res.model_dir}")
+    for k, v in res.outputs.items():
+        print(f"{k:>32}: {v}")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train.trainer import TrainConfig, train
 
@@ -226,6 +254,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-o", "--output", required=True, help="PNG to write")
     p.set_defaults(func=_cmd_show)
+
+    p = sub.add_parser("triangulate", help="triangulate points and lift 3D lines with known poses (COLMAP)")
+    p.add_argument("--images", default=None, help="image folder (names as in the reference model)")
+    p.add_argument("--reference", default=None, help="COLMAP model (text or binary) with the known poses")
+    p.add_argument("--dataset", default=None, help="eth3d: read --scene from --root instead")
+    p.add_argument("--scene", default=None)
+    p.add_argument("--root", default="datasets/eth3d")
+    p.add_argument("-o", "--output", required=True, help="output folder (caches, model/, lines.obj, ...)")
+    p.add_argument("--weights", default=None, help="default: the embedded model")
+    p.add_argument("--max-keypoints", type=int, default=2048)
+    p.add_argument("--resize", type=int, default=None)
+    p.add_argument("--num-neighbors", type=int, default=10)
+    p.add_argument("--no-lines", action="store_true", help="points only")
+    p.set_defaults(func=_cmd_triangulate)
 
     p = sub.add_parser("train", help="distil the UPAL network (resumes from <out>/last.pt)")
     p.add_argument("config", help="JSON training config (see pipelines/train/cpu.json)")

@@ -1,0 +1,1 @@
+"""Dataset readers (ETH3D) and evaluation protocols. Download scripts: ``datasets/``."""

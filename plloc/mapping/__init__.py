@@ -1,0 +1,1 @@
+"""Mapping: COLMAP point triangulation with known poses (``triangulation``)."""

@@ -1,0 +1,169 @@
+"""Absolute camera pose from 2D-3D point and line correspondences (PoseLib LO-RANSAC).
+
+Conventions: 2D coordinates and the camera's principal point in COLMAP pixels (centre of
+the top-left pixel at (0.5, 0.5)); the returned pose is ``cam_from_world``
+(x_cam = R X_world + t).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MIN_POINTS = 3  # P3P; with lines, P2P1LL / P1P2LL / P3LL need three features in total
+
+
+@dataclass
+class PoseResult:
+    """Outcome of ``estimate_pose``.
+
+    status: "ok" or "failed"; reason says why a query failed (empty when ok).
+    R, t: cam_from_world rotation (3x3) and translation (3,); None when failed.
+    num_point_inliers, num_line_inliers: RANSAC inliers (lines after the cheirality check).
+    point_inliers, line_inliers: boolean masks over the inputs.
+    """
+
+    status: str
+    reason: str = ""
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    num_point_inliers: int = 0
+    num_line_inliers: int = 0
+    point_inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    line_inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def cam_from_world(self) -> np.ndarray | None:
+        """3 x 4 [R | t], world-to-camera; None when failed."""
+        return None if self.R is None else np.c_[self.R, self.t]
+
+    @property
+    def qvec(self) -> np.ndarray | None:
+        """Rotation as a unit quaternion (w, x, y, z), COLMAP's order."""
+        return None if self.R is None else rotmat_to_qvec(self.R)
+
+
+def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(R).as_quat()
+    q = np.array([w, x, y, z])
+    return q if q[0] >= 0 else -q
+
+
+def camera_dict(camera) -> dict:
+    """A COLMAP-style camera dict (model, width, height, params) from a dict or a
+    pycolmap.Camera."""
+    if isinstance(camera, dict):
+        missing = [k for k in ("model", "width", "height", "params") if k not in camera]
+        if missing:
+            raise ValueError(f"camera dict lacks {missing}; give model, width, height, params (COLMAP).")
+        model = camera["model"]
+        model = getattr(model, "name", model)
+        return {
+            "model": str(model),
+            "width": int(camera["width"]),
+            "height": int(camera["height"]),
+            "params": [float(p) for p in camera["params"]],
+        }
+    if all(hasattr(camera, a) for a in ("model", "width", "height", "params")):
+        model = camera.model
+        return {
+            "model": str(getattr(model, "name", model)),
+            "width": int(camera.width),
+            "height": int(camera.height),
+            "params": [float(p) for p in np.asarray(camera.params)],
+        }
+    raise ValueError(f"camera must be a COLMAP-style dict or a pycolmap.Camera, not {type(camera).__name__}.")
+
+
+def _array(x, shape_tail: tuple[int, ...], name: str) -> np.ndarray:
+    a = np.asarray(x, np.float64)
+    if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
+        want = "K x " + " x ".join(map(str, shape_tail))
+        raise ValueError(f"{name} must be {want}, got shape {a.shape}.")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} has NaN or infinite values; drop those correspondences first.")
+    return a
+
+
+def estimate_pose(
+    points2D,
+    points3D,
+    camera,
+    lines2D=None,
+    lines3D=None,
+    max_point_error: float = 5.0,
+    max_line_error: float = 5.0,
+    min_inliers: int = 6,
+    max_iterations: int = 100000,
+    refine: bool = True,
+) -> PoseResult:
+    """Camera pose from 2D-3D points and, optionally, 2D-3D lines.
+
+    Args:
+        points2D: N x 2 pixels (COLMAP convention); points3D: N x 3 world points.
+        camera: COLMAP-style dict {model, width, height, params} or a pycolmap.Camera.
+        lines2D: K x 2 x 2 segments (endpoints, pixels); lines3D: K x 2 x 3 world
+            segments; row i corresponds to row i (give a 2D line once per 3D candidate
+            for one-to-many correspondences).
+        max_point_error: RANSAC threshold on point reprojection error (px).
+        max_line_error: RANSAC threshold on the line error (px, distance of the 2D
+            endpoints to the projected 3D line).
+        min_inliers: fewer point + line inliers than this reports a failure.
+
+    Returns:
+        ``PoseResult``; with lines the solver is PoseLib's P3P / P2P1LL / P1P2LL / P3LL
+        LO-RANSAC (``estimate_absolute_pose_pnpl``), else P3P (``estimate_absolute_pose``).
+    """
+    import poselib
+
+    p2 = _array(points2D, (2,), "points2D")
+    p3 = _array(points3D, (3,), "points3D")
+    if len(p2) != len(p3):
+        raise ValueError(f"points2D ({len(p2)}) and points3D ({len(p3)}) must have the same length.")
+    use_lines = lines2D is not None and lines3D is not None
+    if (lines2D is None) != (lines3D is None):
+        raise ValueError("Give both lines2D and lines3D, or neither.")
+    l2 = _array(lines2D, (2, 2), "lines2D") if use_lines else np.zeros((0, 2, 2))
+    l3 = _array(lines3D, (2, 3), "lines3D") if use_lines else np.zeros((0, 2, 3))
+    if len(l2) != len(l3):
+        raise ValueError(f"lines2D ({len(l2)}) and lines3D ({len(l3)}) must have the same length.")
+    cam = camera_dict(camera)
+    empty = {"point_inliers": np.zeros(len(p2), bool), "line_inliers": np.zeros(len(l2), bool)}
+    if len(p2) + len(l2) < MIN_POINTS or len(p2) < 1 and len(l2) < 3:
+        return PoseResult("failed", f"too few correspondences ({len(p2)} points, {len(l2)} lines)", **empty)
+    ransac = {
+        "max_reproj_error": float(max_point_error),
+        "max_epipolar_error": float(max_line_error),
+        "max_iterations": int(max_iterations),
+    }
+    bundle = {} if refine else {"max_iterations": 0}
+    if len(l2):
+        pose, info = poselib.estimate_absolute_pose_pnpl(
+            p2, p3, l2[:, 0], l2[:, 1], l3[:, 0], l3[:, 1], cam, ransac, bundle
+        )
+        lin = np.asarray(info.get("inliers_lines", np.zeros(len(l2))), bool)
+    else:
+        pose, info = poselib.estimate_absolute_pose(p2, p3, cam, ransac, bundle)
+        lin = np.zeros(0, bool)
+    pin = np.asarray(info.get("inliers", np.zeros(len(p2))), bool)
+    R, t = np.asarray(pose.R), np.asarray(pose.t)
+    if len(l2):  # cheirality: both 3D endpoints of an inlier line in front of the camera
+        depth = (l3 @ R.T + t)[..., 2]
+        lin &= (depth > 0).all(1)
+    n = int(pin.sum() + lin.sum())
+    if not np.isfinite(R).all() or not np.isfinite(t).all():
+        return PoseResult("failed", "the solver returned no valid pose", **empty)
+    if n < min_inliers:
+        return PoseResult(
+            "failed",
+            f"only {int(pin.sum())} point and {int(lin.sum())} line inliers (< {min_inliers})",
+            **empty,
+        )
+    return PoseResult("ok", "", R, t, int(pin.sum()), int(lin.sum()), pin, lin)

@@ -1,0 +1,144 @@
+"""Synthetic scenes, 3D line lifting, exports, ETH3D helpers and known-pose triangulation."""
+
+import numpy as np
+import pytest
+
+from plloc.datasets.eth3d import accuracy_completeness, read_ply_points, scan_points, scene_paths
+from plloc.mapping.export import read_tracks, write_obj, write_ply_lines, write_ply_points, write_tracks
+from plloc.mapping.lines3d import LiftConfig, View, lift_lines, track_errors
+from plloc.synthetic import DEFAULT_K, backproject, camera_path, look_at, make_scene, render, write_7scenes
+
+from .conftest import shared_path
+
+
+def test_render_is_exact_and_deterministic():
+    scene = make_scene(0)
+    poses = camera_path(10, seed=0)
+    K = DEFAULT_K * np.array([[0.5], [0.5], [1]])  # 320 x 240
+    img0, d0 = render(scene, K, *poses[0], 320, 240)
+    again, _ = render(make_scene(0), K, *poses[0], 320, 240)
+    assert img0.shape == (240, 320, 3) and (img0 == again).all()
+    assert (d0 > 0).all() and d0.max() < 10
+    # depth is consistent across views: pixels of view 0 land where view 1 sees the same depth
+    R1, t1 = poses[1]
+    _, d1 = render(scene, K, R1, t1, 320, 240)
+    X = backproject(d0, K, *poses[0])[::97]
+    xc = X @ R1.T + t1
+    p = xc @ K.T
+    p = p[:, :2] / p[:, 2:]
+    inside = (p[:, 0] > 1) & (p[:, 0] < 319) & (p[:, 1] > 1) & (p[:, 1] < 239)
+    z1 = d1[p[inside, 1].astype(int), p[inside, 0].astype(int)]
+    visible = np.abs(z1 - xc[inside, 2]) < 0.02  # not occluded in view 1
+    assert inside.mean() > 0.3 and visible.mean() > 0.8
+
+
+def test_write_7scenes_layout(tmp_path):
+    root = write_7scenes(
+        tmp_path / "syn",
+        n_train=2,
+        n_test=1,
+        width=160,
+        height=120,
+        K=DEFAULT_K * np.array([[0.25], [0.25], [1]]),
+    )
+    assert (root / "seq-01" / "frame-000001.color.png").is_file()
+    assert (root / "seq-02" / "frame-000000.depth.png").is_file()
+    T = np.loadtxt(root / "seq-01" / "frame-000000.pose.txt")
+    assert T.shape == (4, 4) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
+    assert (root / "TrainSplit.txt").read_text().strip() == "sequence1"
+
+
+def synthetic_lines(rng, n=40):
+    segs = []
+    for _ in range(n):
+        a = rng.uniform([-1, -1, 3], [1, 1, 5])
+        segs.append(np.stack([a, a + rng.normal(0, 0.4, 3)]))
+    return np.array(segs)
+
+
+def test_lift_lines_recovers_segments():
+    rng = np.random.default_rng(0)
+    segs3d = synthetic_lines(rng)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    views = []
+    for k in range(5):
+        c = np.array([-0.6 + 0.3 * k, 0.1 * np.sin(k), 0])
+        R, t = look_at(c, np.array([0, 0, 4.0]))
+        v = View(K, R, t, np.zeros((0, 2, 2)))
+        p, _ = v.project(segs3d.reshape(-1, 3))
+        v.lines = p.reshape(-1, 2, 2) + rng.normal(0, 0.2, (len(segs3d), 2, 2))
+        views.append(v)
+    ident = np.stack([np.arange(len(segs3d))] * 2, 1)
+    matches = {(a, b): ident for a in range(5) for b in range(a + 1, 5)}
+    tracks = lift_lines(views, matches, LiftConfig(min_views=3))
+    assert len(tracks) >= 0.8 * len(segs3d)
+    errs = track_errors(views, tracks)
+    assert np.median(errs) < 0.5
+    offs = []
+    for tr in tracks:
+        gt = segs3d[tr.supports[0][1]]
+        d = (gt[1] - gt[0]) / np.linalg.norm(gt[1] - gt[0])
+        offs.append(np.linalg.norm(np.cross(tr.segment - gt[0], d), axis=1).max())  # to the GT line
+        assert len({s[1] for s in tr.supports}) == 1  # one 3D line per track
+    # 0.2 px noise, 1.2 m baseline at 3-5 m: centimetre accuracy except near-degenerate lines
+    assert np.median(offs) < 0.02 and np.percentile(offs, 90) < 0.1
+
+
+def test_exports_roundtrip(tmp_path):
+    from plloc.mapping.lines3d import LineTrack
+
+    segs = np.arange(12, dtype=float).reshape(2, 2, 3)
+    obj = write_obj(tmp_path / "l.obj", segs).read_text().splitlines()
+    assert sum(r.startswith("v ") for r in obj) == 4 and "l 3 4" in obj
+    ply = write_ply_lines(tmp_path / "l.ply", segs).read_text()
+    assert "element edge 2" in ply
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    assert np.allclose(read_ply_points(write_ply_points(tmp_path / "p.ply", pts)), pts)
+    tracks = [LineTrack(segs[0], [(0, 3), (1, 5)]), LineTrack(segs[1], [(2, 1)])]
+    back, names = read_tracks(write_tracks(tmp_path / "t.h5", tracks, ["a", "b", "c"]))
+    assert names == ["a", "b", "c"] and back[0].supports == [(0, 3), (1, 5)]
+    assert np.allclose(back[1].segment, segs[1])
+
+
+def test_eth3d_helpers(tmp_path):
+    with pytest.raises(FileNotFoundError, match="download_eth3d.py"):
+        scene_paths(tmp_path, "courtyard")
+    base = tmp_path / "s" / "dslr_scan_eval"
+    base.mkdir(parents=True)
+    pts = np.random.default_rng(0).uniform(0, 1, (2000, 3))
+    write_ply_points(base / "scan1.ply", pts)
+    (base / "scan_alignment.mlp").write_text(
+        '<MeshLabProject><MeshGroup><MLMesh label="a" filename="scan1.ply"><MLMatrix44>\n'
+        "1 0 0 10 \n0 1 0 0 \n0 0 1 0 \n0 0 0 1 \n</MLMatrix44></MLMesh></MeshGroup></MeshLabProject>"
+    )
+    scan = scan_points(tmp_path, "s")
+    assert np.allclose(np.sort(scan[:, 0]), np.sort(pts[:, 0] + 10))
+    ac = accuracy_completeness(scan[:100] + [0.015, 0, 0], scan)
+    assert ac["accuracy@1cm"] < 50 and ac["accuracy@2cm"] == 100.0
+    assert 0 < ac["completeness@5cm"] <= 100
+
+
+def test_triangulation_on_synthetic_eth3d(tmp_path):
+    """Known-pose triangulation + line lifting end to end (ALIKED-n16 weights from ../shared)."""
+    import plloc
+    from plloc.mapping.triangulation import triangulate_scene
+    from plloc.synthetic import write_eth3d
+
+    weights = shared_path("teachers", "aliked-n16.pth")
+    write_eth3d(tmp_path / "eth3d", n_images=8, n_scan=500_000)
+    images, ref = scene_paths(tmp_path / "eth3d", "synthetic")
+    model = plloc.load_model(weights, max_keypoints=1024, device="cpu")
+    res = triangulate_scene(images, ref, tmp_path / "out", model=model)
+    s = res.summary()
+    assert s["points3D"] > 500 and s["median_reprojection_error"] < 1.0
+    assert s["line_tracks_3plus_views"] >= 20 and s["median_line_reprojection_error"] < 1.5
+    pts = np.array([p.xyz for p in res.reconstruction.points3D.values()])
+    ac = accuracy_completeness(pts, scan_points(tmp_path / "eth3d", "synthetic"))
+    assert ac["accuracy@5cm"] >= 90
+    for key in ("lines_obj", "lines_ply", "points_ply", "top_view", "lines_h5"):
+        assert res.outputs[key].is_file()
+    # a rerun resumes from the cached features and matches
+    res2 = triangulate_scene(images, ref, tmp_path / "out", model=model, lines=False)
+    assert res2.reconstruction.num_points3D() > 500
+    with pytest.raises(FileNotFoundError, match="not in"):
+        triangulate_scene(tmp_path, ref, tmp_path / "bad", model=model)
