@@ -172,6 +172,37 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reconstruct(args: argparse.Namespace) -> int:
+    from .extractor import load_model
+    from .mapping.reconstruction import reconstruct
+
+    params = None
+    if args.camera_params:
+        try:
+            params = [float(v) for v in args.camera_params.split(",")]
+        except ValueError:
+            raise ValueError(
+                f"--camera-params must be comma-separated numbers, got {args.camera_params!r}."
+            ) from None
+    model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
+    res = reconstruct(
+        args.images,
+        args.output,
+        model=model,
+        mapper=args.mapper,
+        camera_mode=args.camera_mode,
+        camera_model=args.camera_model,
+        camera_params=params,
+        lines=not args.no_lines,
+    )
+    for k, v in res.summary().items():
+        print(f"{k:>32}: {v:.3f}" if isinstance(v, float) else f"{k:>32}: {v}")
+    print(f"Model written to {res.model_dir}")
+    for k, v in res.outputs.items():
+        print(f"{k:>32}: {v}")
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train.trainer import TrainConfig, train
 
@@ -269,6 +300,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-lines", action="store_true", help="points only")
     p.set_defaults(func=_cmd_triangulate)
 
+    p = sub.add_parser("reconstruct", help="structure-from-motion with unknown poses (COLMAP) + 3D lines")
+    p.add_argument("--images", required=True, help="image folder (searched recursively)")
+    p.add_argument("-o", "--output", required=True, help="output folder (caches, model/, lines.obj, ...)")
+    p.add_argument("--weights", default=None, help="default: the embedded model")
+    p.add_argument("--max-keypoints", type=int, default=2048)
+    p.add_argument("--resize", type=int, default=None)
+    p.add_argument("--mapper", default="incremental", choices=["incremental", "global"])
+    p.add_argument(
+        "--camera-mode", default="per_folder", choices=["auto", "single", "per_folder", "per_image"]
+    )
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model")
+    p.add_argument(
+        "--camera-params", default=None, help="known intrinsics, e.g. 525,525,320,240 (kept fixed)"
+    )
+    p.add_argument("--no-lines", action="store_true")
+    p.set_defaults(func=_cmd_reconstruct)
+
     p = sub.add_parser("train", help="distil the UPAL network (resumes from <out>/last.pt)")
     p.add_argument("config", help="JSON training config (see pipelines/train/cpu.json)")
     p.add_argument("--steps", type=int, default=None, help="override the config's total steps")
@@ -296,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return args.func(args)
-    except (FileNotFoundError, ValueError, KeyError) as e:
+    except (FileNotFoundError, ValueError, KeyError, RuntimeError, ConnectionError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"plloc {args.command}: error: {msg}", file=sys.stderr)
         return 2

@@ -1,5 +1,7 @@
 """Synthetic scenes, 3D line lifting, exports, ETH3D helpers and known-pose triangulation."""
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -142,3 +144,62 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
     assert res2.reconstruction.num_points3D() > 500
     with pytest.raises(FileNotFoundError, match="not in"):
         triangulate_scene(tmp_path, ref, tmp_path / "bad", model=model)
+
+    # unknown poses: SfM recovers the cameras up to a similarity (known intrinsics)
+    import pycolmap
+
+    from plloc.mapping.reconstruction import reconstruct
+
+    (tmp_path / "sfm").mkdir()
+    shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "sfm" / "features.h5")  # reuse the extraction
+    sfm = reconstruct(
+        images,
+        tmp_path / "sfm",
+        model=model,
+        camera_model="PINHOLE",
+        camera_params=[525, 525, 320, 240],
+        camera_mode="single",
+        lines=False,
+    )
+    gt = pycolmap.Reconstruction(str(ref))
+    g = {im.name: im.projection_center() for im in gt.images.values()}
+    e = {im.name: im.projection_center() for im in sfm.reconstruction.images.values() if im.has_pose}
+    names = sorted(set(g) & set(e))
+    assert len(names) == 8
+    A, B = np.array([e[n] for n in names]), np.array([g[n] for n in names])
+    assert similarity_residual(A, B) < 0.02  # metres, over a ~0.7 m camera path
+
+
+def similarity_residual(A: np.ndarray, B: np.ndarray) -> float:
+    """Max distance after the best similarity alignment of points A onto B (Umeyama)."""
+    ma, mb = A.mean(0), B.mean(0)
+    Ac, Bc = A - ma, B - mb
+    U, S, Vt = np.linalg.svd(Bc.T @ Ac)
+    D = np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / (Ac**2).sum()
+    return float(np.linalg.norm(s * Ac @ R.T + mb - B, axis=1).max())
+
+
+def test_download_resumes_and_extracts(tmp_path):
+    """Download code on a local file:// fixture (no network)."""
+    import tarfile
+
+    from plloc.datasets.download import extract, fetch
+
+    src = tmp_path / "src"
+    (src / "scene" / "images").mkdir(parents=True)
+    (src / "scene" / "images" / "a.txt").write_text("hello")
+    arc = tmp_path / "scene.tar.gz"
+    with tarfile.open(arc, "w:gz") as tf:
+        tf.add(src / "scene", arcname="scene")
+    dest = tmp_path / "dl" / "scene.tar.gz"
+    # a partial file from a killed run is resumed (file:// has no ranges: restarted cleanly)
+    dest.parent.mkdir()
+    dest.with_name(dest.name + ".part").write_bytes(b"junk")
+    fetch(arc.as_uri(), dest)
+    assert dest.read_bytes() == arc.read_bytes() and not dest.with_name(dest.name + ".part").exists()
+    out = extract(dest, tmp_path / "data")
+    assert (out / "scene" / "images" / "a.txt").read_text() == "hello"
+    with pytest.raises(ConnectionError, match="Cannot download"):
+        fetch((tmp_path / "missing.7z").as_uri(), tmp_path / "x.7z")
