@@ -1,0 +1,127 @@
+"""Known-pose mapping on fountain-P11: plloc (points + 3D lines) vs OpenCV RootSIFT, one run.
+
+    python pipelines/benchmark_mapping.py [--weights W] [--max-keypoints 2048] [--out /tmp/plloc_fountain]
+
+Both pipelines use the 11 images (1536 x 1024), the GT cameras of ``sparse_gt``, pairs
+from the known poses (10 nearest cameras), verification against the known poses
+(Sampson error < 4 px) and ``pycolmap.triangulate_points``.
+* RootSIFT: cv2.SIFT_create(2048), RootSIFT descriptors, mutual NN + ratio test 0.8;
+* plloc: the default model (or --weights), 2048 keypoints, mutual NN; lines matched with
+  the Sinkhorn matcher and lifted to 3D (``plloc.mapping.lines3d``).
+Prints points, mean track length, median reprojection error, 3D line tracks with >= 3
+views and their median reprojection error, and wall time (extraction + matching +
+triangulation; plloc's includes line lifting and exports).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+import plloc
+from plloc.mapping.colmap import (
+    create_database,
+    fundamental_from_poses,
+    pose_matrix,
+    read_reference,
+    sampson_error,
+    triangulate,
+    write_two_view,
+)
+from plloc.mapping.triangulation import triangulate_scene
+from plloc.pairs import pose_pairs
+
+SCENE = Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview" / "fountain-P11"
+
+
+def rootsift_baseline(out: Path, n: int = 2048) -> dict:
+    t0 = time.perf_counter()
+    rec = read_reference(SCENE / "sparse_gt")
+    sift = cv2.SIFT_create(n)
+    kp, desc = {}, {}
+    for im in rec.images.values():
+        grey = cv2.imread(str(SCENE / "images" / im.name), cv2.IMREAD_GRAYSCALE)
+        k, d = sift.detectAndCompute(grey, None)
+        d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-9))
+        kp[im.name] = np.array([p.pt for p in k], np.float64) + 0.5  # OpenCV -> COLMAP pixels
+        desc[im.name] = d.astype(np.float32)
+    pairs = pose_pairs(
+        {im.name: pose_matrix(im) for im in rec.images.values()}, num_neighbors=10, max_angle=90
+    )
+    by_name = {im.name: im for im in rec.images.values()}
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    db = create_database(out / "database.db", rec)
+    for name, im in by_name.items():
+        db.write_keypoints(im.image_id, kp[name].astype(np.float32))
+    for a, b in pairs:
+        d0, d1 = desc[a], desc[b]
+        sim = d0 @ d1.T
+        n01, n10 = sim.argmax(1), sim.argmax(0)
+        i = np.arange(len(d0))
+        mutual = n10[n01] == i
+        top2 = -np.sort(-sim, axis=1)[:, :2]
+        dist = np.sqrt(np.clip(2 - 2 * top2, 0, None))
+        ok = mutual & (dist[:, 0] < 0.8 * dist[:, 1])
+        m = np.stack([i[ok], n01[ok]], 1)
+        F = fundamental_from_poses(rec, by_name[a], by_name[b])
+        inl = sampson_error(F, kp[a][m[:, 0]], kp[b][m[:, 1]]) <= 4.0
+        write_two_view(db, by_name[a].image_id, by_name[b].image_id, m, inl)
+    db.close()
+    tri = triangulate(rec, out / "database.db", SCENE / "images", out / "model")
+    errs = [p.error for p in tri.points3D.values()]
+    return {
+        "points3D": tri.num_points3D(),
+        "track": float(np.mean([p.track.length() for p in tri.points3D.values()])),
+        "reproj": float(np.median(errs)),
+        "lines": "-",
+        "line_reproj": "-",
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--weights", default=None)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_fountain"))
+    args = ap.parse_args()
+    rows = {"OpenCV RootSIFT": rootsift_baseline(args.out / "rootsift", args.max_keypoints)}
+    shutil.rmtree(args.out / "plloc", ignore_errors=True)
+    t0 = time.perf_counter()
+    model = plloc.load_model(args.weights, max_keypoints=args.max_keypoints)
+    res = triangulate_scene(SCENE / "images", SCENE / "sparse_gt", args.out / "plloc", model=model)
+    s = res.summary()
+    rows["plloc"] = {
+        "points3D": s["points3D"],
+        "track": s["mean_track_length"],
+        "reproj": s["median_reprojection_error"],
+        "lines": s["line_tracks_3plus_views"],
+        "line_reproj": s["median_line_reprojection_error"],
+        "seconds": time.perf_counter() - t0,
+    }
+    print(f"\nfountain-P11, 11 images 1536x1024, known poses, {args.max_keypoints} keypoints")
+    print(
+        f"{'pipeline':<16}{'points':>8}{'track':>7}{'reproj px':>10}"
+        f"{'3D lines':>9}{'line px':>8}{'time s':>8}"
+    )
+    for name, r in rows.items():
+        lr = r["line_reproj"] if isinstance(r["line_reproj"], str) else f"{r['line_reproj']:.2f}"
+        print(
+            f"{name:<16}{r['points3D']:>8}{r['track']:>7.2f}{r['reproj']:>10.2f}{r['lines']!s:>9}{lr:>8}"
+            f"{r['seconds']:>8.1f}"
+        )
+    b, p = rows["OpenCV RootSIFT"], rows["plloc"]
+    print(
+        f"plloc / RootSIFT points: {p['points3D'] / max(b['points3D'], 1):.2f}x; "
+        f"obj: {res.outputs.get('lines_obj')}"
+    )
+
+
+if __name__ == "__main__":
+    main()
