@@ -203,6 +203,99 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_intrinsics(path) -> dict[str, dict]:
+    """hloc-style query list: ``name MODEL WIDTH HEIGHT params...`` per line."""
+    out = {}
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"Intrinsics file not found: {p}.")
+    for k, line in enumerate(p.read_text().splitlines(), 1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if len(parts) < 5:
+            raise ValueError(f"{p}:{k}: expected 'name MODEL WIDTH HEIGHT params...', got {line!r}.")
+        try:
+            out[parts[0]] = {
+                "model": parts[1],
+                "width": int(parts[2]),
+                "height": int(parts[3]),
+                "params": [float(v) for v in parts[4:]],
+            }
+        except ValueError:
+            raise ValueError(f"{p}:{k}: width, height and params must be numbers: {line!r}.") from None
+    return out
+
+
+def _print_table(table: dict) -> None:
+    keys = ["queries", "failed", "median_cm", "median_deg", "recall_5cm_5deg", "recall_2cm_2deg"]
+    print(f"{'':<14}" + "".join(f"{k:>16}" for k in keys))
+    for label, row in table.items():
+        cells = "".join(f"{row[k]:>16.3f}" if isinstance(row[k], float) else f"{row[k]:>16}" for k in keys)
+        print(f"{label:<14}{cells}")
+
+
+def _cmd_localize(args: argparse.Namespace) -> int:
+    from .extractor import load_model
+
+    if args.scene:
+        from .datasets import localize_7scenes
+        from .datasets.sevenscenes import scene_dir
+
+        scene_dir(args.root, args.scene)  # clear message with the download command when absent
+        model = load_model(args.weights, max_keypoints=args.max_keypoints)
+
+        table = localize_7scenes.run(
+            args.root,
+            args.scene,
+            args.output,
+            model,
+            lines=not args.no_lines,
+            num_retrieved=args.num_retrieved,
+        )
+        _print_table(table)
+        print(f"Poses written to {args.output}")
+        return 0
+    if not (args.map and args.queries and args.intrinsics):
+        raise ValueError("Give --scene NAME (7-Scenes), or --map DIR --queries DIR --intrinsics FILE.")
+    from .localization import LocalizationMap, localize, write_results
+    from .pairs import read_pairs
+
+    cams = _read_intrinsics(args.intrinsics)
+    qdir = Path(args.queries)
+    missing = [n for n in cams if not (qdir / n).is_file()]
+    if missing:
+        raise FileNotFoundError(
+            f"{len(missing)} query image(s) of {args.intrinsics} not in {qdir}: {missing[:5]}"
+        )
+    retrieval = None
+    if args.retrieval:
+        retrieval = {}
+        for a, b in read_pairs(args.retrieval):
+            retrieval.setdefault(a, []).append(b)
+    lmap = LocalizationMap.load(args.map)
+    res = localize(
+        model,
+        lmap,
+        {n: qdir / n for n in cams},
+        cams,
+        retrieval=retrieval,
+        num_retrieved=args.num_retrieved,
+        use_lines=not args.no_lines,
+    )
+    out = write_results(args.output, res)
+    ok = sum(r.ok for r in res.values())
+    print(f"{ok}/{len(res)} queries localized; poses in {out}, status in {out}.status")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+
+    run_demo(args.output, weights=args.weights)
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .train.trainer import TrainConfig, train
 
@@ -316,6 +409,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-lines", action="store_true")
     p.set_defaults(func=_cmd_reconstruct)
+
+    p = sub.add_parser("localize", help="point+line visual localization (7-Scenes or your own queries)")
+    p.add_argument(
+        "--scene", default=None, help="7-Scenes scene (e.g. stairs): map from TrainSplit, query TestSplit"
+    )
+    p.add_argument("--root", default="datasets/7scenes")
+    p.add_argument("--map", default=None, help="map folder written by `plloc triangulate`")
+    p.add_argument("--queries", default=None, help="query image folder (with --map)")
+    p.add_argument("--intrinsics", default=None, help="'name MODEL W H params...' per query (with --map)")
+    p.add_argument("--retrieval", default=None, help="pairs file 'query db_image' (default: plloc VLAD)")
+    p.add_argument("--num-retrieved", type=int, default=10)
+    p.add_argument("--no-lines", action="store_true", help="points only")
+    p.add_argument("--weights", default=None, help="default: the embedded model")
+    p.add_argument("--max-keypoints", type=int, default=2048)
+    p.add_argument("-o", "--output", required=True, help="output folder (--scene) or poses.txt (--map)")
+    p.set_defaults(func=_cmd_localize)
+
+    p = sub.add_parser("demo", help="synthetic scene -> point+line map -> localization table (no download)")
+    p.add_argument("-o", "--output", default="plloc_demo")
+    p.add_argument("--weights", default=None, help="default: the embedded model")
+    p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("train", help="distil the UPAL network (resumes from <out>/last.pt)")
     p.add_argument("config", help="JSON training config (see pipelines/train/cpu.json)")

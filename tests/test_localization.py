@@ -1,0 +1,99 @@
+"""Localization: VLAD retrieval, the 7-Scenes pipeline on a synthetic scene, CLI paths."""
+
+import numpy as np
+import pytest
+
+from plloc.retrieval import VLAD
+
+from .conftest import shared_path
+from .test_cli import plloc_cli
+
+
+def test_vlad_retrieves_the_right_image():
+    rng = np.random.default_rng(0)
+    db = [rng.normal(size=(300, 16)).astype(np.float32) for _ in range(6)]
+    db = [d / np.linalg.norm(d, axis=1, keepdims=True) for d in db]
+    vlad = VLAD.fit(db, k=8)
+    g = np.stack([vlad.encode(d) for d in db])
+    for i, d in enumerate(db):
+        q = d[rng.permutation(300)[:200]] + 0.05 * rng.normal(size=(200, 16)).astype(np.float32)
+        assert vlad.top_k(vlad.encode(q), g, [f"im{k}" for k in range(6)], 1) == [f"im{i}"]
+    with pytest.raises(ValueError, match="at least"):
+        VLAD.fit([db[0][:3]], k=8)
+
+
+def test_localize_synthetic_7scenes(tmp_path):
+    from plloc.synthetic import write_7scenes
+
+    weights = shared_path("teachers", "aliked-n16.pth")
+    root = tmp_path / "7scenes"
+    write_7scenes(root / "synth", n_train=14, n_test=6)
+    out = tmp_path / "out"
+    proc = plloc_cli(
+        "localize",
+        "--scene",
+        "synth",
+        "--root",
+        root,
+        "-o",
+        out,
+        "--weights",
+        weights,
+        "--max-keypoints",
+        1024,
+        "--num-retrieved",
+        5,
+    )
+    rows = {ln.split()[0]: ln.split()[1:] for ln in proc.stdout.splitlines() if ln.startswith("points")}
+    recall_lines = float(rows["points+lines"][4])
+    assert recall_lines >= 0.95 and float(rows["points"][4]) >= 0.95
+    poses = (out / "poses_points_lines.txt").read_text().splitlines()
+    assert len(poses) == 6 and len(poses[0].split()) == 8
+    assert (out / "map" / "lines.obj").is_file()
+
+    # your own queries against the map: hloc-style intrinsics file, pose + status files
+    names = ["seq-02/frame-000000.color.png", "seq-02/frame-000003.color.png"]
+    intr = tmp_path / "queries.txt"
+    intr.write_text("".join(f"{n} PINHOLE 640 480 525 525 320 240\n" for n in names))
+    res = tmp_path / "poses.txt"
+    proc = plloc_cli(
+        "localize",
+        "--map",
+        out / "map",
+        "--queries",
+        root / "synth",
+        "--intrinsics",
+        intr,
+        "-o",
+        res,
+        "--weights",
+        weights,
+        "--max-keypoints",
+        1024,
+    )
+    assert "2/2 queries localized" in proc.stdout
+    gt = {ln.split()[0]: ln.split()[1:] for ln in poses}
+    mine = {ln.split()[0]: np.array(ln.split()[1:], float) for ln in res.read_text().splitlines()}
+    for n in names:
+        assert np.abs(mine[n][4:] - np.array(gt[n][4:], float)).max() < 0.05  # same poses as the scene run
+    assert all(" ok " in ln for ln in res.with_name("poses.txt.status").read_text().splitlines())
+
+
+def test_localize_errors(tmp_path):
+    proc = plloc_cli("localize", "--scene", "stairs", "--root", tmp_path, "-o", tmp_path / "o", check=False)
+    assert proc.returncode == 2 and "download_7scenes.py" in proc.stderr
+    intr = tmp_path / "q.txt"
+    intr.write_text("a.png PINHOLE 640\n")
+    proc = plloc_cli(
+        "localize",
+        "--map",
+        tmp_path,
+        "--queries",
+        tmp_path,
+        "--intrinsics",
+        intr,
+        "-o",
+        tmp_path / "p.txt",
+        check=False,
+    )
+    assert proc.returncode == 2 and "expected 'name MODEL WIDTH HEIGHT" in proc.stderr
