@@ -17,24 +17,19 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 import plloc
-from plloc.mapping.colmap import (
-    create_database,
-    fundamental_from_poses,
-    pose_matrix,
-    read_reference,
-    sampson_error,
-    triangulate,
-    write_two_view,
-)
+from plloc.mapping.colmap import pose_matrix, read_reference
 from plloc.mapping.triangulation import triangulate_scene
 from plloc.pairs import pose_pairs
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rootsift import rootsift, triangulate_rootsift  # noqa: E402
 
 SCENE = Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview" / "fountain-P11"
 
@@ -42,38 +37,12 @@ SCENE = Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview" / 
 def rootsift_baseline(out: Path, n: int = 2048) -> dict:
     t0 = time.perf_counter()
     rec = read_reference(SCENE / "sparse_gt")
-    sift = cv2.SIFT_create(n)
-    kp, desc = {}, {}
-    for im in rec.images.values():
-        grey = cv2.imread(str(SCENE / "images" / im.name), cv2.IMREAD_GRAYSCALE)
-        k, d = sift.detectAndCompute(grey, None)
-        d = np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-9))
-        kp[im.name] = np.array([p.pt for p in k], np.float64) + 0.5  # OpenCV -> COLMAP pixels
-        desc[im.name] = d.astype(np.float32)
+    feats = {im.name: rootsift(SCENE / "images" / im.name, n) for im in rec.images.values()}
     pairs = pose_pairs(
         {im.name: pose_matrix(im) for im in rec.images.values()}, num_neighbors=10, max_angle=90
     )
-    by_name = {im.name: im for im in rec.images.values()}
     shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    db = create_database(out / "database.db", rec)
-    for name, im in by_name.items():
-        db.write_keypoints(im.image_id, kp[name].astype(np.float32))
-    for a, b in pairs:
-        d0, d1 = desc[a], desc[b]
-        sim = d0 @ d1.T
-        n01, n10 = sim.argmax(1), sim.argmax(0)
-        i = np.arange(len(d0))
-        mutual = n10[n01] == i
-        top2 = -np.sort(-sim, axis=1)[:, :2]
-        dist = np.sqrt(np.clip(2 - 2 * top2, 0, None))
-        ok = mutual & (dist[:, 0] < 0.8 * dist[:, 1])
-        m = np.stack([i[ok], n01[ok]], 1)
-        F = fundamental_from_poses(rec, by_name[a], by_name[b])
-        inl = sampson_error(F, kp[a][m[:, 0]], kp[b][m[:, 1]]) <= 4.0
-        write_two_view(db, by_name[a].image_id, by_name[b].image_id, m, inl)
-    db.close()
-    tri = triangulate(rec, out / "database.db", SCENE / "images", out / "model")
+    tri = triangulate_rootsift(rec, SCENE / "images", pairs, out, feats)
     errs = [p.error for p in tri.points3D.values()]
     return {
         "points3D": tri.num_points3D(),
