@@ -1,13 +1,14 @@
 """Extraction benchmark: network, fast LSD, classical LSD and OpenCV LSD, one run.
 
-    python pipelines/benchmark_extraction.py [--image PATH] [--repeats 7]
+    python pipelines/benchmark_extraction.py [--image PATH] [--repeats 7] [--weights W]
 
 Times on the boat image resized to 800 px long side (default image:
 ../shared/data/homography/boat/img1.png, falling back to plloc's generated sample):
-network forward (fp32, bf16), lines in DF mode (tensor preprocessing + growing) on a
-distance field rasterised from OpenCV's segments (the stand-in for a trained DF head),
-lines in classical mode, OpenCV's LSD, and the full extraction (network + DKD + SDDH +
-DF-mode lines + endpoint descriptors) at 800x800. Prints a table of medians, the ratios
+network forward (fp32, bf16), lines in DF mode (preprocessing + growing) on a distance
+field rasterised from OpenCV's segments and on the trained model's own DF (embedded
+weights, or --weights), lines in classical mode, OpenCV's LSD, and the full extraction
+(network + DKD + SDDH + DF-mode lines + endpoint descriptors) at 800x800 with the trained
+model. Prints a table of medians, the ratios
 against OpenCV measured in the same run, and the process's peak memory.
 """
 
@@ -22,7 +23,7 @@ from pathlib import Path
 import cv2
 import torch
 
-from plloc.extractor import Extractor, cpu_supports_bf16
+from plloc.extractor import Extractor, cpu_supports_bf16, load_model
 from plloc.lines import detect_lines, distance_field_from_segments
 from plloc.models.upal import UPAL
 from plloc.sample import sample_image
@@ -57,6 +58,7 @@ def main() -> None:
     )
     parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE)
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--weights", default=None, help="model for the learned-DF rows (default: embedded)")
     args = parser.parse_args()
     torch.manual_seed(0)
     if args.image.is_file():
@@ -80,7 +82,16 @@ def main() -> None:
     t_cl = timeit(lambda: detect_lines(grey), args.repeats)
     rows.append(("plloc classical LSD", t_cl, f"{len(detect_lines(grey)[0])} segments"))
     t_df = timeit(lambda: detect_lines(grey_t, df_t), args.repeats)
-    rows.append(("plloc fast LSD (DF mode)", t_df, f"{len(detect_lines(grey_t, df_t)[0])} segments"))
+    rows.append(("plloc fast LSD, rasterised DF", t_df, f"{len(detect_lines(grey_t, df_t)[0])} segments"))
+    trained = None
+    try:
+        trained = load_model(args.weights, device="cpu")
+    except FileNotFoundError:
+        print("No trained weights: learned-DF rows skipped (pass --weights).")
+    if trained is not None and trained.has_distance_field:
+        learned = torch.from_numpy(trained.extract(rgb, max_lines=0).distance_field)
+        t_df = timeit(lambda: detect_lines(grey_t, learned), args.repeats)
+        rows.append(("plloc fast LSD, learned DF", t_df, f"{len(detect_lines(grey_t, learned)[0])} segments"))
 
     net = UPAL().eval()
     x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
@@ -100,12 +111,14 @@ def main() -> None:
     full_net.df = torch.from_numpy(
         distance_field_from_segments(sq_grey.shape, lsd.detect(sq_grey)[0].reshape(-1, 2, 2))
     )
-    model = Extractor(full_net, device="cpu")
+    model = (
+        trained if trained is not None and trained.has_distance_field else Extractor(full_net, device="cpu")
+    )
     t_full = timeit(lambda: model.extract(sq), args.repeats)
     f = model.extract(sq)
     rows.append(
         (
-            "full extraction 800x800",
+            f"full extraction 800x800 ({'trained' if model is trained else 'rasterised DF'})",
             t_full,
             f"{len(f.keypoints)} kpts, {len(f.lines)} lines, bf16={model.use_bf16}",
         )
