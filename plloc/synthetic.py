@@ -204,15 +204,24 @@ def _bilinear(tex: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _quad_window(q: Quad, K, R, t, w, h):
-    """Pixel window (r0, r1, c0, c1) that can see the quad, or None for the full image."""
-    corners = np.array([q.origin, q.origin + q.u, q.origin + q.v, q.origin + q.u + q.v])
-    xc = corners @ R.T + t
-    if (xc[:, 2] <= 1e-3).any():
-        return None  # partly behind the camera: test every pixel
-    p = xc @ K.T
+    """Pixel window (r0, r1, c0, c1) that can see the quad (empty when it is behind the
+    camera): its outline is clipped at the near plane, then projected."""
+    corners = np.array([q.origin, q.origin + q.u, q.origin + q.u + q.v, q.origin + q.v]) @ R.T + t
+    near = 1e-3
+    poly = []
+    for k in range(4):  # Sutherland-Hodgman against z >= near
+        a, b = corners[k], corners[(k + 1) % 4]
+        if a[2] >= near:
+            poly.append(a)
+        if (a[2] >= near) != (b[2] >= near):
+            s = (near - a[2]) / (b[2] - a[2])
+            poly.append(a + s * (b - a))
+    if not poly:
+        return 0, 0, 0, 0
+    p = np.array(poly) @ K.T
     p = p[:, :2] / p[:, 2:]
-    c0, r0 = np.floor(p.min(0)).astype(int) - 1
-    c1, r1 = np.ceil(p.max(0)).astype(int) + 1
+    c0, r0 = np.floor(np.clip(p.min(0), -1e6, 1e6)).astype(int) - 1
+    c1, r1 = np.ceil(np.clip(p.max(0), -1e6, 1e6)).astype(int) + 1
     return max(r0, 0), min(r1, h), max(c0, 0), min(c1, w)
 
 
@@ -232,8 +241,7 @@ def render(
     best = np.full((hh, ww), np.inf)
     colour = np.zeros((hh, ww, 3), np.float32)
     for q in scene.quads:
-        win = _quad_window(q, Ks, R, t, ww, hh)
-        r0, r1, c0, c1 = win if win is not None else (0, hh, 0, ww)
+        r0, r1, c0, c1 = _quad_window(q, Ks, R, t, ww, hh)
         if r1 <= r0 or c1 <= c0:
             continue
         d = dirs[r0:r1, c0:c1]
@@ -287,6 +295,9 @@ def backproject(depth: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) 
 DEFAULT_K = np.array([[525.0, 0, 320.0], [0, 525.0, 240.0], [0, 0, 1]])
 
 
+ETH3D_K = np.array([[1050.0, 0, 640.0], [0, 1050.0, 480.0], [0, 0, 1]])  # 1280 x 960, same FOV
+
+
 def _write_png(path: Path, img: np.ndarray) -> None:
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
     if img.ndim == 3:
@@ -336,15 +347,16 @@ def write_eth3d(
     scene_name: str = "synthetic",
     seed: int = 0,
     n_images: int = 12,
-    width: int = 640,
-    height: int = 480,
-    K: np.ndarray = DEFAULT_K,
+    width: int = 1280,
+    height: int = 960,
+    K: np.ndarray = ETH3D_K,
     n_scan: int = 2_000_000,
     room: tuple[float, float, float] = (4.0, 5.0, 2.6),
     radius: float = 0.7,
 ) -> Path:
     """An ETH3D-style scene folder ``root/scene_name`` (see module docstring): a smaller
-    room than the 7-Scenes-style one, seen from closer, as ETH3D's close-range scans."""
+    room than the 7-Scenes-style one, seen from closer and at a higher resolution
+    (1280 x 960), as ETH3D's close-range DSLR captures."""
     from .pose import rotmat_to_qvec
 
     base = Path(root) / scene_name

@@ -136,7 +136,7 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
     assert s["line_tracks_3plus_views"] >= 20 and s["median_line_reprojection_error"] < 1.5
     pts = np.array([p.xyz for p in res.reconstruction.points3D.values()])
     ac = accuracy_completeness(pts, scan_points(tmp_path / "eth3d", "synthetic"))
-    assert ac["accuracy@5cm"] >= 90
+    assert ac["accuracy@2cm"] >= 95  # the bar on the synthetic ETH3D-style scene
     for key in ("lines_obj", "lines_ply", "points_ply", "top_view", "lines_h5"):
         assert res.outputs[key].is_file()
     # a rerun resumes from the cached features and matches
@@ -157,7 +157,7 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
         tmp_path / "sfm",
         model=model,
         camera_model="PINHOLE",
-        camera_params=[525, 525, 320, 240],
+        camera_params=[1050, 1050, 640, 480],
         camera_mode="single",
         lines=False,
     )
@@ -167,7 +167,7 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
     names = sorted(set(g) & set(e))
     assert len(names) == 8
     A, B = np.array([e[n] for n in names]), np.array([g[n] for n in names])
-    assert similarity_residual(A, B) < 0.02  # metres, over a ~0.7 m camera path
+    assert similarity_residual(A, B) < 0.01  # metres, over a ~0.7 m camera path
 
 
 def similarity_residual(A: np.ndarray, B: np.ndarray) -> float:
