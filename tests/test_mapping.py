@@ -84,6 +84,8 @@ def test_lift_lines_recovers_segments():
         assert len({s[1] for s in tr.supports}) == 1  # one 3D line per track
     # 0.2 px noise, 1.2 m baseline at 3-5 m: centimetre accuracy except near-degenerate lines
     assert np.median(offs) < 0.02 and np.percentile(offs, 90) < 0.1
+    refined = lift_lines(views, matches, LiftConfig(min_views=3, refine=True))
+    assert len(refined) == len(tracks) and np.median(track_errors(views, refined)) <= np.median(errs) + 1e-6
 
 
 def test_exports_roundtrip(tmp_path):
@@ -203,3 +205,25 @@ def test_download_resumes_and_extracts(tmp_path):
     assert (out / "scene" / "images" / "a.txt").read_text() == "hello"
     with pytest.raises(ConnectionError, match="Cannot download"):
         fetch((tmp_path / "missing.7z").as_uri(), tmp_path / "x.7z")
+
+
+def test_point_guided_proposals_rescue_degenerate_lines():
+    """A 3D line parallel to the baseline has no two-view plane intersection; the points
+    triangulated on it still give its 3D position."""
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    seg3d = np.array([[-0.8, 0.3, 4.0], [0.8, 0.3, 4.0]])  # along x, like the camera motion
+    views, obs = [], {}
+    for k in range(4):
+        R, t = np.eye(3), -np.array([0.2 * k, 0.0, 0.0])
+        v = View(K, R, t, np.zeros((0, 2, 2)))
+        p, _ = v.project(seg3d)
+        v.lines = p[None]
+        views.append(v)
+        X = seg3d[0] + np.linspace(0.1, 0.9, 6)[:, None] * (seg3d[1] - seg3d[0])
+        obs[k] = (v.project(X)[0], X)
+    matches = {(a, b): np.array([[0, 0]]) for a in range(4) for b in range(a + 1, 4)}
+    assert lift_lines(views, matches) == []  # degenerate without points
+    tracks = lift_lines(views, matches, point_obs=obs)
+    assert len(tracks) == 1 and tracks[0].num_views == 4
+    d = np.linalg.norm(np.cross(tracks[0].segment - seg3d[0], [1.0, 0, 0]), axis=1)
+    assert d.max() < 1e-3

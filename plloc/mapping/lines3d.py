@@ -80,6 +80,7 @@ class LiftConfig:
     max_angle: float = 5.0  # degrees
     min_views: int = 3
     min_length_3d: float = 0.0
+    refine: bool = False  # least-squares refinement of each track with the cameras fixed (slower)
 
 
 def _ray_plane(origin: np.ndarray, dirs: np.ndarray, plane: np.ndarray) -> np.ndarray:
@@ -176,20 +177,59 @@ def _closest_on_line(c: np.ndarray, d: np.ndarray, origin: np.ndarray, dirs: np.
     return np.where(den > 1e-9, (b * e - dd) / np.maximum(den, 1e-9), -dd)
 
 
+def point_guided_proposals(
+    view: View, xy: np.ndarray, X: np.ndarray, conf: LiftConfig, max_dist: float = 1.5, min_points: int = 3
+) -> dict[int, np.ndarray]:
+    """3D segments for the 2D lines of one image from the triangulated points observed on
+    them: points whose 2D observation lies within ``max_dist`` px of a segment (inside its
+    extent) are fitted with a robust 3D line when they are collinear in 3D; the segment is
+    bounded by the 2D endpoints' rays. Returns {line index: 2 x 3 segment}."""
+    out: dict[int, np.ndarray] = {}
+    segs = view.lines
+    if len(xy) < min_points or len(segs) == 0:
+        return out
+    a, b = segs[:, 0], segs[:, 1]
+    d = b - a
+    ln = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    u = d / ln[:, None]
+    rel = xy[None] - a[:, None]  # L x P x 2
+    along_t = np.einsum("lpc,lc->lp", rel, u)
+    perp = np.abs(rel[..., 0] * u[:, None, 1] - rel[..., 1] * u[:, None, 0])
+    near = (perp <= max_dist) & (along_t >= 0) & (along_t <= ln[:, None])
+    for li in np.flatnonzero(near.sum(1) >= min_points):
+        P = X[near[li]]
+        c, dirn = _fit_line(P)
+        r = np.linalg.norm(np.cross(P - c, dirn), axis=1)
+        if np.median(r) > 0.01 * max(np.ptp(P @ dirn), 1e-9) + 1e-3:
+            continue  # not collinear in 3D (points of different surfaces)
+        rays = view.rays(segs[li])
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        if (np.abs(rays @ dirn) > np.cos(np.radians(conf.min_ray_angle))).any():
+            continue
+        s = _closest_on_line(c, dirn, view.center, rays)
+        out[int(li)] = np.stack([c + s[0] * dirn, c + s[1] * dirn])
+    return out
+
+
 def lift_lines(
     views: list[View],
     line_matches: dict[tuple[int, int], np.ndarray],
     config: LiftConfig | None = None,
+    point_obs: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> list[LineTrack]:
     """3D line tracks from per-image segments and pairwise line matches.
 
     Args:
         views: cameras, poses and 2D segments of each image.
         line_matches: (a, b) -> M x 2 int (line index in a, in b).
+        point_obs: optional image index -> (N x 2 observations, N x 3 triangulated points):
+            adds point-guided proposals, which also link line matches whose two-view
+            plane intersection is degenerate (line close to an epipolar line).
     """
     conf = config or LiftConfig()
     uf = _UnionFind()
     props: dict[tuple[int, int], list[np.ndarray]] = {}
+    guided = {k: point_guided_proposals(views[k], *obs, conf) for k, obs in (point_obs or {}).items()}
     for (a, b), m in line_matches.items():
         if len(m) == 0:
             continue
@@ -199,6 +239,16 @@ def lift_lines(
             for (i, j), s in zip(mm[ok], seg[ok], strict=True):
                 uf.union((x, int(i)), (y, int(j)))
                 props.setdefault((x, int(i)), []).append(s)
+            # point-guided: a proposal of line i that reprojects onto line j links them too
+            gx = guided.get(x, {})
+            for (i, j), k in zip(mm, ok, strict=True):
+                g = gx.get(int(i))
+                if g is None or k:
+                    continue
+                dist, ang, ov = line_reprojection(views[y], g[None], views[y].lines[int(j)][None])
+                if dist[0] <= conf.max_reproj and ang[0] <= conf.max_angle and ov[0]:
+                    uf.union((x, int(i)), (y, int(j)))
+                    props.setdefault((x, int(i)), []).append(g)
     groups: dict = {}
     for node in props:
         groups.setdefault(uf.find(node), set()).add(node)
@@ -229,6 +279,19 @@ def lift_lines(
             continue
         lo, hi = np.percentile(s, [10, 90])
         seg = np.stack([c + lo * d, c + hi * d])
+        if conf.refine:  # refine the infinite line, then re-bound it by the same rays
+            r = refine_segment(views, seg, keep)
+            c2, d2 = r[0], (r[1] - r[0]) / max(np.linalg.norm(r[1] - r[0]), 1e-12)
+            s2 = []
+            for img, li in keep:
+                v = views[img]
+                rays = v.rays(v.lines[li])
+                rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+                good = np.abs(rays @ d2) < np.cos(np.radians(conf.min_ray_angle))
+                s2.extend(_closest_on_line(c2, d2, v.center, rays[good]))
+            if len(s2) >= 2:
+                lo, hi = np.percentile(s2, [10, 90])
+                seg = np.stack([c2 + lo * d2, c2 + hi * d2])
         if np.linalg.norm(seg[1] - seg[0]) <= conf.min_length_3d:
             continue
         dist, overlap = line_reprojection_many(views, seg, keep)
@@ -236,6 +299,27 @@ def lift_lines(
         if len({i for i, _ in keep}) >= conf.min_views:
             tracks.append(LineTrack(seg, keep))
     return tracks
+
+
+def refine_segment(views: list[View], seg: np.ndarray, supports) -> np.ndarray:
+    """Refine a 3D segment with fixed cameras: minimise the perpendicular distances (px) of
+    the supporting 2D endpoints to the projected line (scipy least_squares, soft-L1)."""
+    from scipy.optimize import least_squares
+
+    data = [(views[i], views[i].lines[li]) for i, li in supports]
+
+    def residuals(x):
+        s3 = x.reshape(2, 3)
+        out = []
+        for v, l2 in data:
+            p, _ = v.project(s3)
+            d = p[1] - p[0]
+            n = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-9)
+            out.extend((l2 - p[0]) @ n)
+        return np.asarray(out)
+
+    res = least_squares(residuals, seg.reshape(-1), loss="soft_l1", f_scale=1.0, max_nfev=50)
+    return res.x.reshape(2, 3) if res.success else seg
 
 
 def line_reprojection_many(views: list[View], seg: np.ndarray, supports) -> tuple[np.ndarray, np.ndarray]:

@@ -77,7 +77,13 @@ def lift_scene_lines(rec, features: Path, matches: Path, pairs, config: LiftConf
     for a, b in pairs:
         if a in idx and b in idx:
             lm[idx[a], idx[b]] = read_matches(matches, a, b)["line_matches"]
-    tracks = lift_lines(views, lm, config)
+    obs = {}
+    by_name = {im.name: im for im in rec.images.values()}
+    for k, n in enumerate(names):
+        pts = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in by_name[n].points2D if p.has_point3D()]
+        if pts:
+            obs[k] = (np.array([a for a, _ in pts]), np.array([b for _, b in pts]))
+    tracks = lift_lines(views, lm, config, point_obs=obs)
     return tracks, views, names
 
 
