@@ -85,7 +85,8 @@ def test_lift_lines_recovers_segments():
     # 0.2 px noise, 1.2 m baseline at 3-5 m: centimetre accuracy except near-degenerate lines
     assert np.median(offs) < 0.02 and np.percentile(offs, 90) < 0.1
     refined = lift_lines(views, matches, LiftConfig(min_views=3, refine=True))
-    assert len(refined) == len(tracks) and np.median(track_errors(views, refined)) <= np.median(errs) + 1e-6
+    assert len(refined) == len(tracks)
+    assert np.mean(track_errors(views, refined) ** 2) <= np.mean(errs**2) * 1.01  # least squares: no worse
 
 
 def test_exports_roundtrip(tmp_path):
