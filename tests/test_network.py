@@ -154,3 +154,26 @@ def test_missing_embedded_weights_is_a_clear_error(monkeypatch, tmp_path):
     monkeypatch.setattr(weights, "EMBEDDED_DIR", tmp_path)
     with pytest.raises(FileNotFoundError, match="Pass weights explicitly"):
         plloc.load_model(None)
+
+
+def test_embedded_weights_load_verified_and_detect_lines(monkeypatch, tmp_path):
+    import shutil
+
+    from plloc.models import weights
+    from plloc.sample import sample_image
+
+    path = weights.embedded_weights()  # shipped in the package; checksum verified
+    assert path.stat().st_size <= 4 * 1024 * 1024
+    model = plloc.load_model(device="cpu", max_keypoints=256)
+    assert model.kind == "plloc" and model.has_distance_field
+    f = model.extract(sample_image())
+    assert len(f.keypoints) == 256 and len(f.lines) > 20  # DF-mode lines on the generated image
+    assert np.nanmin(f.distance_field) >= 0 and np.nanmax(f.distance_field) <= 5.0 + 1e-4
+    # a corrupted copy is refused by the checksum
+    shutil.copytree(path.parent, tmp_path / "w")
+    data = bytearray((tmp_path / "w" / path.name).read_bytes())
+    data[-100] ^= 0xFF
+    (tmp_path / "w" / path.name).write_bytes(bytes(data))
+    monkeypatch.setattr(weights, "EMBEDDED_DIR", tmp_path / "w")
+    with pytest.raises(ValueError, match="Checksum mismatch"):
+        plloc.load_model()

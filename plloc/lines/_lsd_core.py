@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 _TWO_PI = 2.0 * math.pi
 _THREE_HALF_PI = 1.5 * math.pi
@@ -358,7 +358,7 @@ def grow_segments(
     reg_x = np.empty(h * w, dtype=np.int64)
     reg_y = np.empty(h * w, dtype=np.int64)
     rec = np.empty(12, dtype=np.float64)
-    out = np.empty((256, 7), dtype=np.float64)
+    out = np.empty((256, 12), dtype=np.float64)
     count = 0
     for si in range(seeds.shape[0]):
         sx = seeds[si, 0]
@@ -374,24 +374,42 @@ def grow_segments(
             size = _refine(reg_x, reg_y, size, modgrad, uc, us, state, reg_angle, prec, p, rec, density_th)
             if size == 0:
                 continue
-        log_nfa = math.nan
-        if validate:
-            log_nfa = _rect_improve(rec, uc, us, log_nt, log_eps)
-            if log_nfa <= log_eps:
-                continue
         if count == out.shape[0]:
-            grown = np.empty((2 * count, 7), dtype=np.float64)
+            grown = np.empty((2 * count, 12), dtype=np.float64)
             grown[:count] = out
             out = grown
-        out[count, 0] = rec[_R_X1]
-        out[count, 1] = rec[_R_Y1]
-        out[count, 2] = rec[_R_X2]
-        out[count, 3] = rec[_R_Y2]
-        out[count, 4] = rec[_R_W]
-        out[count, 5] = rec[_R_P]
-        out[count, 6] = log_nfa
+        out[count] = rec
         count += 1
-    return out[:count].copy()
+    # Validation does not change which pixels are used (LSD keeps a rejected region's
+    # pixels used), so all candidates are validated after growing, in parallel.
+    cand = out[:count]
+    nfa = np.full(count, math.nan)
+    if validate:
+        _validate_all(cand, uc, us, log_nt, log_eps, nfa)
+    n_ok = 0
+    for i in range(count):
+        if not validate or nfa[i] > log_eps:
+            n_ok += 1
+    res = np.empty((n_ok, 7), dtype=np.float64)
+    j = 0
+    for i in range(count):
+        if not validate or nfa[i] > log_eps:
+            res[j, 0] = cand[i, _R_X1]
+            res[j, 1] = cand[i, _R_Y1]
+            res[j, 2] = cand[i, _R_X2]
+            res[j, 3] = cand[i, _R_Y2]
+            res[j, 4] = cand[i, _R_W]
+            res[j, 5] = cand[i, _R_P]
+            res[j, 6] = nfa[i]
+            j += 1
+    return res
+
+
+@njit(cache=True, parallel=True)
+def _validate_all(cand, uc, us, log_nt, log_eps, nfa):
+    """rect_improve + NFA of every candidate rectangle (rows of cand, improved in place)."""
+    for i in prange(cand.shape[0]):
+        nfa[i] = _rect_improve(cand[i], uc, us, log_nt, log_eps)
 
 
 @njit(cache=True)
@@ -429,7 +447,7 @@ def pseudo_order(modgrad, uc, us, n_bins):
     return seeds
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, parallel=True)
 def df_field(grey, dist, kernel, r, max_dist, min_grad, stride, fraction, n_bins):
     """The fast LSD's level-line field and seeds in one CPU pass (the CPU twin of
     ``detect.df_level_lines``' tensor ops).
@@ -443,7 +461,7 @@ def df_field(grey, dist, kernel, r, max_dist, min_grad, stride, fraction, n_bins
     h, w = grey.shape
     half = kernel.shape[0] // 2
     tmp = np.empty((h, w), np.float32)
-    for y in range(h):
+    for y in prange(h):
         for x in range(w):
             acc = 0.0
             for i in range(-half, half + 1):
@@ -451,7 +469,7 @@ def df_field(grey, dist, kernel, r, max_dist, min_grad, stride, fraction, n_bins
                 acc += kernel[i + half] * grey[y, xx]
             tmp[y, x] = acc
     g = np.empty((h, w), np.float32)
-    for y in range(h):
+    for y in prange(h):
         for x in range(w):
             acc = 0.0
             for i in range(-half, half + 1):
@@ -464,7 +482,7 @@ def df_field(grey, dist, kernel, r, max_dist, min_grad, stride, fraction, n_bins
     us = np.zeros((hh, ww), np.float32)
     dcs = np.empty((hh, ww), np.float32)
     min_g2 = 4.0 * min_grad * min_grad
-    for y in range(hh):
+    for y in prange(hh):
         for x in range(ww):
             s = 0.0
             for dy in range(2):

@@ -240,10 +240,14 @@ def _gaussian_taps(sigma: float) -> np.ndarray:
 def df_level_lines_cpu(grey: np.ndarray, distance_field: np.ndarray, conf: LineConfig):
     """``df_level_lines`` for CPU inputs as one fused numba pass (same field; seeds
     ordered by DF up to 1/4096 of ``df_max_distance``): no intermediate tensors."""
+    taps = _gaussian_taps(conf.df_sigma)
+    g = np.ascontiguousarray(grey, np.float32)
+    if len(taps) > 1:  # the same separable kernel and replicate border as the tensor path
+        g = cv2.sepFilter2D(g, cv2.CV_32F, taps, taps, borderType=cv2.BORDER_REPLICATE)
     return df_field(
-        np.ascontiguousarray(grey, np.float32),
+        g,
         np.ascontiguousarray(distance_field, np.float32),
-        _gaussian_taps(conf.df_sigma),
+        np.ones(1, np.float32),
         float(conf.df_radius),
         float(conf.df_max_distance),
         float(conf.df_min_gradient),
