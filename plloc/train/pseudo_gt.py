@@ -9,6 +9,7 @@ float field in pixels, NaN where no warp saw the pixel. Cached once in HDF5 (flo
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -130,7 +131,8 @@ def build_cache(
     workers = workers or min(2, os.cpu_count() or 1)
     bar = tqdm(total=len(images), initial=len(images) - len(todo), desc="pseudo-GT DF", unit="img")
     if todo:
-        with ProcessPoolExecutor(workers) as pool:
+        # spawn, not fork: the parent may already run numba/torch thread pools
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             for name, df in pool.map(_one, todo, chunksize=4):
                 append_array(partial, name, df.astype(np.float16), attrs={"num_warps": conf.num_warps})
                 bar.update()
