@@ -164,12 +164,16 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
     res = triangulate_scene(
         images, reference, args.output, model=model, num_neighbors=args.num_neighbors, lines=not args.no_lines
     )
+    _print_mapping(res)
+    return 0
+
+
+def _print_mapping(res) -> None:
     for k, v in res.summary().items():
         print(f"{k:>32}: {v:.3f}" if isinstance(v, float) else f"{k:>32}: {v}")
     print(f"Model written to {res.model_dir}")
     for k, v in res.outputs.items():
         print(f"{k:>32}: {v}")
-    return 0
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
@@ -195,11 +199,7 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
         camera_params=params,
         lines=not args.no_lines,
     )
-    for k, v in res.summary().items():
-        print(f"{k:>32}: {v:.3f}" if isinstance(v, float) else f"{k:>32}: {v}")
-    print(f"Model written to {res.model_dir}")
-    for k, v in res.outputs.items():
-        print(f"{k:>32}: {v}")
+    _print_mapping(res)
     return 0
 
 

@@ -211,6 +211,24 @@ def point_guided_proposals(
     return out
 
 
+def _bounded(
+    views: list[View], supports, c: np.ndarray, d: np.ndarray, conf: LiftConfig
+) -> np.ndarray | None:
+    """Segment of the 3D line c + s d spanning the 10th-90th percentile of the supporting
+    2D endpoints' rays (rays within ``min_ray_angle`` of the line do not bound it)."""
+    s = []
+    for img, li in supports:
+        v = views[img]
+        rays = v.rays(v.lines[li])
+        rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        good = np.abs(rays @ d) < np.cos(np.radians(conf.min_ray_angle))
+        s.extend(_closest_on_line(c, d, v.center, rays[good]))
+    if len(s) < 2:
+        return None
+    lo, hi = np.percentile(s, [10, 90])
+    return np.stack([c + lo * d, c + hi * d])
+
+
 def lift_lines(
     views: list[View],
     line_matches: dict[tuple[int, int], np.ndarray],
@@ -268,30 +286,14 @@ def lift_lines(
                 keep.append((img, li))
         if len({i for i, _ in keep}) < conf.min_views:
             continue
-        s = []
-        for img, li in keep:
-            v = views[img]
-            rays = v.rays(v.lines[li])
-            rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-            good = np.abs(rays @ d) < np.cos(np.radians(conf.min_ray_angle))
-            s.extend(_closest_on_line(c, d, v.center, rays[good]))
-        if len(s) < 2:
+        seg = _bounded(views, keep, c, d, conf)
+        if seg is None:
             continue
-        lo, hi = np.percentile(s, [10, 90])
-        seg = np.stack([c + lo * d, c + hi * d])
         if conf.refine:  # refine the infinite line, then re-bound it by the same rays
             r = refine_segment(views, seg, keep)
-            c2, d2 = r[0], (r[1] - r[0]) / max(np.linalg.norm(r[1] - r[0]), 1e-12)
-            s2 = []
-            for img, li in keep:
-                v = views[img]
-                rays = v.rays(v.lines[li])
-                rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-                good = np.abs(rays @ d2) < np.cos(np.radians(conf.min_ray_angle))
-                s2.extend(_closest_on_line(c2, d2, v.center, rays[good]))
-            if len(s2) >= 2:
-                lo, hi = np.percentile(s2, [10, 90])
-                seg = np.stack([c2 + lo * d2, c2 + hi * d2])
+            d2 = (r[1] - r[0]) / max(np.linalg.norm(r[1] - r[0]), 1e-12)
+            seg2 = _bounded(views, keep, r[0], d2, conf)
+            seg = seg if seg2 is None else seg2
         if np.linalg.norm(seg[1] - seg[0]) <= conf.min_length_3d:
             continue
         dist, overlap = line_reprojection_many(views, seg, keep)
