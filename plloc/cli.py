@@ -160,6 +160,9 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
                 "Give --images DIR and --reference SPARSE_DIR (or --dataset eth3d --scene NAME)."
             )
         images, reference = args.images, args.reference
+    from .mapping.colmap import check_image_names, read_reference
+
+    check_image_names(read_reference(reference), images)  # input errors before loading the model
     model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
     res = triangulate_scene(
         images, reference, args.output, model=model, num_neighbors=args.num_neighbors, lines=not args.no_lines

@@ -228,3 +228,36 @@ def test_point_guided_proposals_rescue_degenerate_lines():
     assert len(tracks) == 1 and tracks[0].num_views == 4
     d = np.linalg.norm(np.cross(tracks[0].segment - seg3d[0], [1.0, 0, 0]), axis=1)
     assert d.max() < 1e-3
+
+
+def test_triangulate_cli_errors(tmp_path):
+    from .test_cli import plloc_cli
+
+    proc = plloc_cli(
+        "triangulate",
+        "--dataset",
+        "eth3d",
+        "--scene",
+        "courtyard",
+        "--root",
+        tmp_path,
+        "-o",
+        tmp_path / "o",
+        check=False,
+    )
+    assert proc.returncode == 2 and "download_eth3d.py" in proc.stderr
+    proc = plloc_cli(
+        "triangulate",
+        "--images",
+        tmp_path,
+        "--reference",
+        tmp_path / "none",
+        "-o",
+        tmp_path / "o",
+        check=False,
+    )
+    assert proc.returncode == 2 and "Reference model folder not found" in proc.stderr
+    proc = plloc_cli(
+        "reconstruct", "--images", tmp_path, "-o", tmp_path / "o", "--camera-params", "a,b", check=False
+    )
+    assert proc.returncode == 2 and "comma-separated numbers" in proc.stderr
