@@ -9,7 +9,7 @@ and the seeds:
   OpenCV means density refinement without NFA validation); ``refine="adv"`` adds LSD's
   rectangle improvement and NFA test.
 * distance field (DF): magnitude max(r - D, 0), angle from the blurred image's
-  gradient, undefined where D > 2 px; seeds are the 20 % lowest-DF pixels of a
+  gradient, undefined where D > 1.5 px (paper: 2 px); seeds are the 20 % lowest-DF pixels of a
   stride-2 grid in increasing DF order. These steps are tensor ops on the DF's device;
   only region growing and validation run on the CPU.
 
@@ -55,7 +55,10 @@ class LineConfig:
     refine: str = "std"  # "none" | "std" (OpenCV default) | "adv" (+ NFA validation)
     # distance-field mode
     df_radius: float = 5.0
-    df_max_distance: float = 2.0
+    # angle undefined where D > df_max_distance. The paper uses 2 px; 1.5 px measured (learned
+    # DF, boat + graf at 800 px) as repeatable (rep@3 0.833 vs 0.831), better localised
+    # (0.59 vs 0.63 px) and 1.5x faster (pipelines/benchmark_extraction.py)
+    df_max_distance: float = 1.5
     df_seed_stride: int = 2
     df_seed_fraction: float = 0.2
     df_sigma: float = 0.8
