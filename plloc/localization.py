@@ -72,13 +72,17 @@ class LocalizationMap:
                 for img, li in t.supports:
                     segs[(tnames[img], li)] = t.segment
         cache = map_dir / f"vlad{vocabulary}.npz"
+        vlad = gd = None
         if cache.is_file():
             z = np.load(cache, allow_pickle=False)
-            vlad, gd = VLAD(z["centers"]), z["global"]
-        else:
+            if list(z["names"]) == names:  # else the map was rebuilt: recompute
+                vlad, gd = VLAD(z["centers"]), z["global"]
+        if vlad is None:
             vlad = VLAD.fit([feats[n].descriptors for n in names], k=min(vocabulary, 8 * len(names)))
             gd = np.stack([vlad.encode(feats[n].descriptors) for n in names])
-            np.savez(cache, centers=vlad.centers, **{"global": gd})
+            tmp = cache.with_name(cache.stem + ".tmp.npz")
+            np.savez(tmp, centers=vlad.centers, names=np.array(names), **{"global": gd})
+            tmp.replace(cache)
         return cls(names, feats, point_ids, xyz, segs, vlad, gd)
 
     def retrieve(self, feats: Features, k: int) -> list[str]:
