@@ -75,7 +75,7 @@ class LocalizationMap:
         vlad = gd = None
         if cache.is_file():
             z = np.load(cache, allow_pickle=False)
-            if list(z["names"]) == names:  # else the map was rebuilt: recompute
+            if "names" in z and list(z["names"]) == names:  # else the map was rebuilt: recompute
                 vlad, gd = VLAD(z["centers"]), z["global"]
         if vlad is None:
             vlad = VLAD.fit([feats[n].descriptors for n in names], k=min(vocabulary, 8 * len(names)))
