@@ -277,6 +277,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         for a, b in read_pairs(args.retrieval):
             retrieval.setdefault(a, []).append(b)
     lmap = LocalizationMap.load(args.map)
+    model = load_model(args.weights, max_keypoints=args.max_keypoints)
     res = localize(
         model,
         lmap,

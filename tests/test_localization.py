@@ -5,7 +5,6 @@ import pytest
 
 from plloc.retrieval import VLAD
 
-from .conftest import shared_path
 from .test_cli import plloc_cli
 
 
@@ -25,7 +24,6 @@ def test_vlad_retrieves_the_right_image():
 def test_localize_synthetic_7scenes(tmp_path):
     from plloc.synthetic import write_7scenes
 
-    weights = shared_path("teachers", "aliked-n16.pth")
     root = tmp_path / "7scenes"
     write_7scenes(root / "synth", n_train=14, n_test=6)
     out = tmp_path / "out"
@@ -37,8 +35,6 @@ def test_localize_synthetic_7scenes(tmp_path):
         root,
         "-o",
         out,
-        "--weights",
-        weights,
         "--max-keypoints",
         1024,
         "--num-retrieved",
@@ -66,8 +62,6 @@ def test_localize_synthetic_7scenes(tmp_path):
         intr,
         "-o",
         res,
-        "--weights",
-        weights,
         "--max-keypoints",
         1024,
     )
