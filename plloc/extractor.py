@@ -16,12 +16,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import warnings
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .config import config_from_dict
 from .image import resize_max_side, rgb_to_grey, to_float_rgb, to_grey_uint8
 from .lines.detect import LineConfig, detect_lines
 from .models.upal import UPAL, dkd
@@ -48,11 +49,7 @@ class ExtractorConfig:
 
     @classmethod
     def from_dict(cls, options: dict) -> ExtractorConfig:
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - valid)
-        if unknown:
-            raise ValueError(f"Unknown extractor option(s) {unknown}; valid options: {sorted(valid)}.")
-        conf = replace(cls(), **options)
+        conf = config_from_dict(cls, options, "extractor")
         if conf.precision not in ("auto", "fp32", "bf16"):
             raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {conf.precision!r}.")
         if conf.max_keypoints < 0 or conf.max_lines < 0:

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import logging
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
 from tqdm import tqdm
 
+from .config import config_from_dict
 from .extract import _open_resumable
 from .io import list_images, list_pairs, read_features_from, write_matches
 from .matching import LineMatchConfig, guided_line_mask, match_lines, match_points, two_view_geometry
@@ -40,11 +41,7 @@ class MatchConfig:
 
     @classmethod
     def from_dict(cls, options: dict) -> MatchConfig:
-        known = {f.name for f in fields(cls)}
-        bad = sorted(set(options) - known)
-        if bad:
-            raise ValueError(f"Unknown matching option(s) {bad}. Known: {sorted(known)}.")
-        conf = cls(**options)
+        conf = config_from_dict(cls, options, "matching")
         conf.lines = LineMatchConfig.from_dict(conf.lines).to_dict()
         return conf
 

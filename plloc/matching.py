@@ -15,11 +15,12 @@ pixel conventions except the geometric filter, which takes COLMAP-convention pix
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
 
+from .config import config_from_dict
 from .geometry import along, homog_lines, interval_overlap, line_distance, overlaps, seg_lengths, warp_points
 
 
@@ -173,11 +174,7 @@ class LineMatchConfig:
 
     @classmethod
     def from_dict(cls, options: dict) -> LineMatchConfig:
-        known = {f.name for f in fields(cls)}
-        bad = sorted(set(options) - known)
-        if bad:
-            raise ValueError(f"Unknown line matcher option(s) {bad}. Known: {sorted(known)}.")
-        conf = cls(**options)
+        conf = config_from_dict(cls, options, "line matcher")
         if conf.method not in ("sinkhorn", "nn"):
             raise ValueError(f"Line matcher method must be 'sinkhorn' or 'nn', not {conf.method!r}.")
         return conf

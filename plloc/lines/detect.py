@@ -23,13 +23,14 @@ from __future__ import annotations
 import logging
 import math
 import warnings
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..config import config_from_dict
 from ..image import rgb_to_grey, to_float_rgb, to_grey_uint8
 from ._lsd_core import df_field, grow_segments, pseudo_order
 
@@ -67,11 +68,7 @@ class LineConfig:
 
     @classmethod
     def from_dict(cls, options: dict) -> LineConfig:
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - valid)
-        if unknown:
-            raise ValueError(f"Unknown line option(s) {unknown}; valid options: {sorted(valid)}.")
-        conf = replace(cls(), **options)
+        conf = config_from_dict(cls, options, "line")
         if conf.refine not in ("none", "std", "adv"):
             raise ValueError(f"refine must be 'none', 'std' or 'adv', got {conf.refine!r}.")
         if not 0 < conf.ang_th < 180:

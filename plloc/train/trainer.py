@@ -20,13 +20,14 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..config import config_from_dict
 from ..models.upal import DF_RADIUS, UPAL, dkd
 from ..models.weights import load_network, sha256
 from .homography import HomographyParams
@@ -97,11 +98,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, raw: dict) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        bad = sorted(set(raw) - known)
-        if bad:
-            raise ValueError(f"Unknown training option(s) {bad}. Known: {sorted(known)}.")
-        return cls(**raw)
+        return config_from_dict(cls, raw, "training")
 
 
 def _device(name: str) -> torch.device:
