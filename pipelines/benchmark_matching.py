@@ -11,23 +11,16 @@ Prints median milliseconds and the torch thread count.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
+import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from plloc.matching import LineMatchConfig, homography_line_mask, match_lines, match_points
 
-
-def timeit(fn, repeats):
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmark_extraction import timeit  # noqa: E402  (one timing helper for the benchmarks)
 
 
 def unit(x):

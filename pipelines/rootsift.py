@@ -20,6 +20,7 @@ from plloc.mapping.colmap import (
     triangulate,
     write_two_view,
 )
+from plloc.matching import match_points
 
 
 def rootsift(path: Path, n: int = 2048) -> tuple[np.ndarray, np.ndarray]:
@@ -30,13 +31,8 @@ def rootsift(path: Path, n: int = 2048) -> tuple[np.ndarray, np.ndarray]:
 
 
 def mnn_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
-    sim = d0 @ d1.T
-    n01, n10 = sim.argmax(1), sim.argmax(0)
-    i = np.arange(len(d0))
-    top2 = -np.sort(-sim, axis=1)[:, :2]
-    dist = np.sqrt(np.clip(2 - 2 * top2, 0, None))
-    ok = (n10[n01] == i) & (dist[:, 0] < ratio * dist[:, 1])
-    return np.stack([i[ok], n01[ok]], 1)
+    """Mutual NN + Lowe ratio test (plloc's point matcher), K x 2 indices."""
+    return match_points(d0, d1, ratio=ratio)[0].astype(np.int64)
 
 
 def triangulate_rootsift(rec: pycolmap.Reconstruction, image_dir: Path, pairs, out: Path, feats: dict):

@@ -4,16 +4,11 @@ import numpy as np
 import pytest
 
 import plloc
+from plloc.localization import pose_errors
 
 from .conftest import shared_path
 
 CAM = {"model": "PINHOLE", "width": 640, "height": 480, "params": [500.0, 500.0, 320.0, 240.0]}
-
-
-def pose_error(R, t, Rg, tg):
-    c, cg = -R.T @ t, -Rg.T @ tg
-    ang = np.degrees(np.arccos(np.clip((np.trace(R.T @ Rg) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(c - cg)), float(ang)
 
 
 def project(X, R, t):
@@ -43,7 +38,7 @@ def test_synthetic_points_and_lines():
     x, X, l2, L, R, t = synthetic(rng)
     for res in (plloc.estimate_pose(x, X, CAM), plloc.estimate_pose(x, X, CAM, l2, L)):
         assert res.ok and res.status == "ok"
-        dt, dr = pose_error(res.R, res.t, R, t)
+        dt, dr = pose_errors(res.R, res.t, R, t)
         assert dt < 0.05 and dr < 0.5
         assert res.cam_from_world.shape == (3, 4) and abs(np.linalg.norm(res.qvec) - 1) < 1e-9
     assert res.num_line_inliers >= 25 and res.num_point_inliers >= 45
@@ -82,7 +77,7 @@ def test_pycolmap_camera_accepted():
     rng = np.random.default_rng(2)
     x, X, _, _, R, t = synthetic(rng, outliers=0.0)
     res = plloc.estimate_pose(x, X, cam)
-    assert res.ok and pose_error(res.R, res.t, R, t)[0] < 0.05
+    assert res.ok and pose_errors(res.R, res.t, R, t)[0] < 0.05
 
 
 def test_stairs_query_points_and_lines():
@@ -96,7 +91,7 @@ def test_stairs_query_points_and_lines():
         d["points2D"], d["points3D"], cam, d["lines2D"][lc[:, 0]], d["lines3D"][lc[:, 1]]
     )
     assert pts.ok and both.ok and both.num_line_inliers >= 5
-    e_pts = pose_error(pts.R, pts.t, d["pose_gt_R"], d["pose_gt_t"])
-    e_both = pose_error(both.R, both.t, d["pose_gt_R"], d["pose_gt_t"])
+    e_pts = pose_errors(pts.R, pts.t, d["pose_gt_R"], d["pose_gt_t"])
+    e_both = pose_errors(both.R, both.t, d["pose_gt_R"], d["pose_gt_t"])
     assert e_both[0] <= 0.05 and e_both[1] <= 2.0
     assert e_both[0] <= e_pts[0] + 1e-3 and e_both[1] <= e_pts[1] + 1e-2

@@ -28,6 +28,8 @@ import torch
 from tqdm import tqdm
 
 from ..config import config_from_dict
+from ..evaluation import point_errors
+from ..matching import match_points
 from ..models.upal import DF_RADIUS, UPAL, dkd
 from ..models.weights import load_network, sha256
 from .homography import HomographyParams
@@ -282,13 +284,8 @@ class Trainer:
                     kd.append((k.float(), self.net.descriptor_branch(out.features[b], k)))
             (k0, d0), (k1, d1) = kd
             if len(k0) and len(k1):
-                sim = d0 @ d1.T
-                n01, n10 = sim.argmax(1), sim.argmax(0)
-                i0 = torch.nonzero(n10[n01] == torch.arange(len(k0), device=sim.device))[:, 0]
-                p = k0[i0].cpu().numpy().astype(np.float64)
-                q = k1[n01[i0]].cpu().numpy()
-                ph = np.c_[p, np.ones(len(p))] @ H01.T
-                err = np.linalg.norm(ph[:, :2] / ph[:, 2:] - q, axis=1)
+                m, _ = match_points(d0, d1)
+                err = point_errors(k0.cpu().numpy(), k1.cpu().numpy(), m, H01)
                 mma.append(float((err < 3).mean()) if len(err) else 0.0)
             dfs.append(
                 float(
