@@ -5,9 +5,12 @@
 Both pipelines use the 11 images (1536 x 1024), the GT cameras of ``sparse_gt``, pairs
 from the known poses (10 nearest cameras), verification against the known poses
 (Sampson error < 4 px) and ``pycolmap.triangulate_points``.
-* RootSIFT: cv2.SIFT_create(2048), RootSIFT descriptors, mutual NN + ratio test 0.8;
-* plloc: the default model (or --weights), 2048 keypoints, mutual NN; lines matched with
-  the Sinkhorn matcher and lifted to 3D (``plloc.mapping.lines3d``).
+* RootSIFT: cv2.SIFT_create(2048), RootSIFT descriptors, mutual NN + ratio test 0.8
+  (the issue's reference), and the same with pose-guided matching;
+* plloc: the default model (or --weights), 2048 keypoints, ``plloc triangulate``'s
+  defaults: mutual NN points, lines matched with the Sinkhorn matcher and lifted to 3D
+  (``plloc.mapping.lines3d``); and the same with pose-guided point matching (``--guided``:
+  candidates within 4 px Sampson distance of the known poses).
 Prints points, mean track length, median reprojection error, 3D line tracks with >= 3
 views and their median reprojection error, and wall time (extraction + matching +
 triangulation; plloc's includes line lifting and exports).
@@ -34,7 +37,7 @@ from rootsift import rootsift, triangulate_rootsift  # noqa: E402
 SCENE = Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview" / "fountain-P11"
 
 
-def rootsift_baseline(out: Path, n: int = 2048) -> dict:
+def rootsift_baseline(out: Path, n: int = 2048, guided: bool = False) -> dict:
     t0 = time.perf_counter()
     rec = read_reference(SCENE / "sparse_gt")
     feats = {im.name: rootsift(SCENE / "images" / im.name, n) for im in rec.images.values()}
@@ -42,7 +45,7 @@ def rootsift_baseline(out: Path, n: int = 2048) -> dict:
         {im.name: pose_matrix(im) for im in rec.images.values()}, num_neighbors=10, max_angle=90
     )
     shutil.rmtree(out, ignore_errors=True)
-    tri = triangulate_rootsift(rec, SCENE / "images", pairs, out, feats)
+    tri = triangulate_rootsift(rec, SCENE / "images", pairs, out, feats, guided=guided)
     errs = [p.error for p in tri.points3D.values()]
     return {
         "points3D": tri.num_points3D(),
@@ -60,36 +63,40 @@ def main() -> None:
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_fountain"))
     args = ap.parse_args()
-    rows = {"OpenCV RootSIFT": rootsift_baseline(args.out / "rootsift", args.max_keypoints)}
-    shutil.rmtree(args.out / "plloc", ignore_errors=True)
-    t0 = time.perf_counter()
-    model = plloc.load_model(args.weights, max_keypoints=args.max_keypoints)
-    res = triangulate_scene(SCENE / "images", SCENE / "sparse_gt", args.out / "plloc", model=model)
-    s = res.summary()
-    rows["plloc"] = {
-        "points3D": s["points3D"],
-        "track": s["mean_track_length"],
-        "reproj": s["median_reprojection_error"],
-        "lines": s["line_tracks_3plus_views"],
-        "line_reproj": s["median_line_reprojection_error"],
-        "seconds": time.perf_counter() - t0,
+    rows = {
+        "OpenCV RootSIFT": rootsift_baseline(args.out / "rootsift", args.max_keypoints),
+        "RootSIFT guided": rootsift_baseline(args.out / "rootsift_guided", args.max_keypoints, guided=True),
     }
+    model = plloc.load_model(args.weights, max_keypoints=args.max_keypoints)
+    for name, guided in (("plloc", False), ("plloc --guided", True)):
+        out = args.out / name.replace(" --", "_")
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        res = triangulate_scene(SCENE / "images", SCENE / "sparse_gt", out, model=model, guided=guided)
+        s = res.summary()
+        rows[name] = {
+            "points3D": s["points3D"],
+            "track": s["mean_track_length"],
+            "reproj": s["median_reprojection_error"],
+            "lines": s["line_tracks_3plus_views"],
+            "line_reproj": s["median_line_reprojection_error"],
+            "seconds": time.perf_counter() - t0,
+        }
+        if not guided:
+            obj = res.outputs.get("lines_obj")
     print(f"\nfountain-P11, 11 images 1536x1024, known poses, {args.max_keypoints} keypoints")
     print(
-        f"{'pipeline':<16}{'points':>8}{'track':>7}{'reproj px':>10}"
+        f"{'pipeline':<18}{'points':>8}{'track':>7}{'reproj px':>10}"
         f"{'3D lines':>9}{'line px':>8}{'time s':>8}"
     )
     for name, r in rows.items():
         lr = r["line_reproj"] if isinstance(r["line_reproj"], str) else f"{r['line_reproj']:.2f}"
         print(
-            f"{name:<16}{r['points3D']:>8}{r['track']:>7.2f}{r['reproj']:>10.2f}{r['lines']!s:>9}{lr:>8}"
+            f"{name:<18}{r['points3D']:>8}{r['track']:>7.2f}{r['reproj']:>10.2f}{r['lines']!s:>9}{lr:>8}"
             f"{r['seconds']:>8.1f}"
         )
     b, p = rows["OpenCV RootSIFT"], rows["plloc"]
-    print(
-        f"plloc / RootSIFT points: {p['points3D'] / max(b['points3D'], 1):.2f}x; "
-        f"obj: {res.outputs.get('lines_obj')}"
-    )
+    print(f"plloc / RootSIFT points: {p['points3D'] / max(b['points3D'], 1):.2f}x; obj: {obj}")
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from plloc.mapping.colmap import (
     triangulate,
     write_two_view,
 )
-from plloc.matching import match_points
+from plloc.matching import match_points, sampson_mask
 
 
 def rootsift(path: Path, n: int = 2048) -> tuple[np.ndarray, np.ndarray]:
@@ -35,15 +35,20 @@ def mnn_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
     return match_points(d0, d1, ratio=ratio)[0].astype(np.int64)
 
 
-def triangulate_rootsift(rec: pycolmap.Reconstruction, image_dir: Path, pairs, out: Path, feats: dict):
+def triangulate_rootsift(
+    rec: pycolmap.Reconstruction, image_dir: Path, pairs, out: Path, feats: dict, guided: bool = False
+):
+    """guided: match among the candidates within 4 px Sampson distance of the known poses
+    (what ``plloc triangulate`` does by default) instead of over all keypoints."""
     by_name = {im.name: im for im in rec.images.values()}
     out.mkdir(parents=True, exist_ok=True)
     db = create_database(out / "database.db", rec)
     for name, im in by_name.items():
         db.write_keypoints(im.image_id, feats[name][0].astype(np.float32))
     for a, b in pairs:
-        m = mnn_ratio(feats[a][1], feats[b][1])
         F = fundamental_from_poses(rec, by_name[a], by_name[b])
+        cand = sampson_mask(feats[a][0], feats[b][0], F, 4.0) if guided else None
+        m = match_points(feats[a][1], feats[b][1], ratio=0.8, candidates=cand)[0].astype(np.int64)
         inl = sampson_error(F, feats[a][0][m[:, 0]], feats[b][0][m[:, 1]]) <= 4.0
         write_two_view(db, by_name[a].image_id, by_name[b].image_id, m, inl)
     db.close()

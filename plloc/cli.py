@@ -165,7 +165,13 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
     check_image_names(read_reference(reference), images)  # input errors before loading the model
     model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
     res = triangulate_scene(
-        images, reference, args.output, model=model, num_neighbors=args.num_neighbors, lines=not args.no_lines
+        images,
+        reference,
+        args.output,
+        model=model,
+        num_neighbors=args.num_neighbors,
+        lines=not args.no_lines,
+        guided=args.guided,
     )
     _print_mapping(res)
     return 0
@@ -395,6 +401,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resize", type=int, default=None)
     p.add_argument("--num-neighbors", type=int, default=10)
     p.add_argument("--no-lines", action="store_true", help="points only")
+    p.add_argument(
+        "--guided",
+        action="store_true",
+        help="pose-guided point matching (within 4 px Sampson distance): more points, less accurate",
+    )
     p.set_defaults(func=_cmd_triangulate)
 
     p = sub.add_parser("reconstruct", help="structure-from-motion with unknown poses (COLMAP) + 3D lines")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -18,7 +19,14 @@ from tqdm import tqdm
 from .config import config_from_dict
 from .extract import _open_resumable
 from .io import list_images, list_pairs, read_features_from, write_matches
-from .matching import LineMatchConfig, guided_line_mask, match_lines, match_points, two_view_geometry
+from .matching import (
+    LineMatchConfig,
+    guided_line_mask,
+    match_lines,
+    match_points,
+    sampson_mask,
+    two_view_geometry,
+)
 from .types import Features
 
 logger = logging.getLogger(__name__)
@@ -30,13 +38,18 @@ class MatchConfig:
 
     ratio / min_similarity: point matcher options (None = plain mutual NN).
     lines: ``LineMatchConfig`` fields.
-    guided: restrict line matching to the candidates allowed by the two-view geometry
-        (homography or fundamental matrix) fitted to the point matches.
+    guided: restrict line matching to the candidates allowed by the two-view geometry:
+        the known fundamental matrix when there is one, else the homography or
+        fundamental matrix fitted to the point matches.
+    epipolar_threshold: with known poses (``run(..., fundamentals=...)``, what
+        ``plloc triangulate`` does): points are matched (mutual NN) only among pairs
+        within this Sampson distance (px).
     """
 
     ratio: float | None = None
     min_similarity: float | None = None
     guided: bool = False
+    epipolar_threshold: float | None = None
     lines: dict = field(default_factory=dict)
 
     @classmethod
@@ -49,14 +62,27 @@ class MatchConfig:
         return asdict(self)
 
 
-def match_pair(f0: Features, f1: Features, config: MatchConfig | None = None) -> dict[str, np.ndarray]:
-    """Point and line matches of two images' features (the matches.h5 fields)."""
+def match_pair(
+    f0: Features, f1: Features, config: MatchConfig | None = None, F: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """Point and line matches of two images' features (the matches.h5 fields).
+
+    F: fundamental matrix of the pair from known poses (x1^T F x0 = 0, COLMAP-convention
+    pixels); used when ``config.epipolar_threshold`` is set.
+    """
     conf = config or MatchConfig()
+    pcand = lcand = None
+    if conf.epipolar_threshold is not None:
+        if F is None:
+            raise ValueError("epipolar_threshold is set but no fundamental matrix was given for the pair.")
+        pcand = sampson_mask(f0.keypoints, f1.keypoints, F, conf.epipolar_threshold)
+        if conf.guided and len(f0.lines) and len(f1.lines):
+            lcand = guided_line_mask(f0.lines, f1.lines, ("fundamental", F))
     pm, ps = match_points(
-        f0.descriptors, f1.descriptors, ratio=conf.ratio, min_similarity=conf.min_similarity
+        f0.descriptors, f1.descriptors, ratio=conf.ratio, min_similarity=conf.min_similarity, candidates=pcand
     )
-    cand = None
-    if conf.guided and len(f0.lines) and len(f1.lines):
+    cand = lcand
+    if conf.guided and cand is None and len(f0.lines) and len(f1.lines):
         cand = guided_line_mask(f0.lines, f1.lines, two_view_geometry(f0.keypoints, f1.keypoints, pm))
     lm, ls, lf = match_lines(f0.line_descriptors, f1.line_descriptors, candidates=cand, **conf.lines)
     return {"point_matches": pm, "point_scores": ps, "line_matches": lm, "line_scores": ls, "line_flips": lf}
@@ -78,9 +104,16 @@ def run(
     output: str | Path,
     config: MatchConfig | None = None,
     overwrite: bool = False,
+    fundamentals: Callable[[str, str], np.ndarray] | None = None,
 ) -> Path:
-    """Match every pair of images of ``features`` into ``output`` (layout in ``plloc.io``)."""
+    """Match every pair of images of ``features`` into ``output`` (layout in ``plloc.io``).
+
+    fundamentals: ``(name0, name1) -> F`` from known poses, needed when
+    ``config.epipolar_threshold`` is set (pose-guided matching).
+    """
     conf = config or MatchConfig()
+    if conf.epipolar_threshold is not None and fundamentals is None:
+        raise ValueError("epipolar_threshold needs known poses: pass fundamentals=(name0, name1) -> F.")
     features, output = Path(features), Path(output)
     if not features.is_file():
         raise FileNotFoundError(f"Features file not found: {features}. Run `plloc extract` first.")
@@ -111,7 +144,8 @@ def run(
                         f"Descriptors of {a} ({f0.descriptors.shape[1]}-d) and {b} "
                         f"({f1.descriptors.shape[1]}-d) differ: extract all images with the same model."
                     )
-                write_matches(out, a, b, match_pair(f0, f1, conf))
+                F = fundamentals(a, b) if conf.epipolar_threshold is not None else None
+                write_matches(out, a, b, match_pair(f0, f1, conf, F))
                 out.flush()
         finally:
             out.close()

@@ -55,12 +55,16 @@ def match_points(
     ratio: float | None = None,
     min_similarity: float | None = None,
     device: str | torch.device | None = None,
+    candidates: np.ndarray | torch.Tensor | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Mutual nearest-neighbour matching of L2-normalised descriptors (N0 x D, N1 x D).
 
     Args:
         ratio: optional Lowe ratio on distances (keep if d1 / d2 < ratio).
         min_similarity: optional minimum cosine similarity.
+        candidates: optional N0 x N1 bool mask of the pairs allowed to match (e.g.
+            ``sampson_mask`` with known poses); the nearest neighbours (and the ratio
+            test's second neighbour) are searched among them only.
 
     Returns:
         matches K x 2 int32 (index in image 0, index in image 1), scores K float32
@@ -69,9 +73,14 @@ def match_points(
     d0, d1 = _t(desc0, device), _t(desc1, device)
     _check_desc(d0, d1, "Point")
     sim = d0 @ d1.T
+    if candidates is not None:
+        cand = torch.as_tensor(candidates, dtype=torch.bool, device=sim.device)
+        if cand.shape != sim.shape:
+            raise ValueError(f"candidates must be {tuple(sim.shape)} (N0 x N1), got {tuple(cand.shape)}.")
+        sim = sim.masked_fill(~cand, -4.0)  # below any cosine similarity
     i, j = mutual_nn(sim)
     score = sim[i, j]
-    keep = torch.ones_like(score, dtype=torch.bool)
+    keep = score > -2.0 if candidates is not None else torch.ones_like(score, dtype=torch.bool)
     if min_similarity is not None:
         keep &= score >= min_similarity
     if ratio is not None and sim.shape[1] >= 2:
@@ -80,6 +89,17 @@ def match_points(
         keep &= dist[:, 0] < ratio * dist[:, 1]
     m = torch.stack([i[keep], j[keep]], 1).cpu().numpy().astype(np.int32)
     return m, score[keep].cpu().numpy().astype(np.float32)
+
+
+def sampson_mask(kpts0: np.ndarray, kpts1: np.ndarray, F: np.ndarray, max_error: float) -> np.ndarray:
+    """N0 x N1: keypoint pairs whose Sampson distance under F (x1^T F x0 = 0, pixels in
+    COLMAP's convention) is at most max_error px."""
+    h0 = np.c_[np.asarray(kpts0, np.float64), np.ones(len(kpts0))]
+    h1 = np.c_[np.asarray(kpts1, np.float64), np.ones(len(kpts1))]
+    Fx0, Ftx1 = h0 @ F.T, h1 @ F  # epipolar lines in image 1 / image 0
+    num = (Fx0 @ h1.T) ** 2  # N0 x N1
+    den = (Fx0[:, :2] ** 2).sum(1)[:, None] + (Ftx1[:, :2] ** 2).sum(1)[None]
+    return num <= max_error**2 * np.maximum(den, 1e-12)
 
 
 def match_points_batch(desc0, desc1, device: str | torch.device | None = None) -> list[np.ndarray]:

@@ -147,18 +147,21 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
     assert res2.reconstruction.num_points3D() > 500
     with pytest.raises(FileNotFoundError, match="not in"):
         triangulate_scene(tmp_path, ref, tmp_path / "bad", model=model)
+    # pose-guided point matching (same features): more points, all consistent with the poses
+    (tmp_path / "guided").mkdir()
+    shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "guided" / "features.h5")
+    g = triangulate_scene(images, ref, tmp_path / "guided", model=model, lines=False, guided=True).summary()
+    assert g["points3D"] > 1.2 * s["points3D"] and g["median_reprojection_error"] < 1.0
 
-    # unknown poses: SfM recovers the cameras up to a similarity (known intrinsics)
+    # unknown poses, the embedded model: SfM recovers the cameras up to a similarity
     import pycolmap
 
     from plloc.mapping.reconstruction import reconstruct
 
-    (tmp_path / "sfm").mkdir()
-    shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "sfm" / "features.h5")  # reuse the extraction
     sfm = reconstruct(
         images,
         tmp_path / "sfm",
-        model=model,
+        model=plloc.load_model(max_keypoints=1024, device="cpu"),
         camera_model="PINHOLE",
         camera_params=[1050, 1050, 640, 480],
         camera_mode="single",

@@ -15,6 +15,7 @@ from plloc.matching import (
     match_lines,
     match_points,
     match_points_batch,
+    sampson_mask,
     sinkhorn_log,
     two_view_geometry,
 )
@@ -73,6 +74,45 @@ def test_point_mnn_recovers_permutation_and_filters():
     assert len(m2) == 0
     with pytest.raises(ValueError, match="different sizes"):
         match_points(d0, d1[:, :64])
+
+
+def test_point_matching_restricted_to_candidates():
+    rng = np.random.default_rng(1)
+    d0 = unit(rng.standard_normal((50, 64))).astype(np.float32)
+    d1 = noisy(d0, rng)
+    cand = np.ones((50, 50), bool)
+    cand[np.arange(10), np.arange(10)] = False  # the true partners of 0..9 are not allowed
+    m, _ = match_points(d0, d1, candidates=cand)
+    assert len(m) >= 40 and cand[m[:, 0], m[:, 1]].all()
+    assert (m[:, 0] == m[:, 1]).sum() == len(m) - np.isin(m[:, 0], np.arange(10)).sum()
+    none, _ = match_points(d0, d1, candidates=np.zeros((50, 50), bool))
+    assert len(none) == 0  # no candidate, no match (never an arbitrary argmax)
+    with pytest.raises(ValueError, match="candidates must be"):
+        match_points(d0, d1, candidates=cand[:10])
+
+
+def test_sampson_mask_keeps_epipolar_pairs():
+    from plloc.mapping.colmap import sampson_error
+
+    rng = np.random.default_rng(2)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    ang = 0.1
+    R = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    t = np.array([-0.5, 0.05, 0.02])
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K).T @ tx @ R @ np.linalg.inv(K)
+    X = rng.uniform([-1, -1, 3], [1, 1, 6], (200, 3))
+    x0 = X @ K.T
+    x1 = (X @ R.T + t) @ K.T
+    x0, x1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+    mask = sampson_mask(x0, x1, F, 2.0)
+    assert mask[np.arange(200), np.arange(200)].all()  # true correspondences
+    assert mask.mean() < 0.05  # a 2 px band holds few of the other pairs
+    i, j = rng.integers(0, 200, (2, 500))
+    np.testing.assert_array_equal(mask[i, j], sampson_error(F, x0[i], x1[j]) <= 2.0)
+    f0 = Features.empty((640, 480))
+    with pytest.raises(ValueError, match="no fundamental matrix"):
+        match_stage.match_pair(f0, f0, match_stage.MatchConfig(epipolar_threshold=4.0))
 
 
 @pytest.mark.parametrize("method", ["sinkhorn", "nn"])

@@ -13,7 +13,15 @@ from plloc.sample import sample_image
 from plloc.train.data import warp_sample
 from plloc.train.homography import HomographyParams, sample_quad
 from plloc.train.pseudo_gt import PseudoGTConfig, homographic_df, segment_distance_field
-from plloc.train.trainer import TrainConfig, Trainer, df_loss, export_weights, weighted_bce
+from plloc.train.trainer import (
+    TrainConfig,
+    Trainer,
+    df_loss,
+    export_weights,
+    info_nce,
+    relational_kl,
+    weighted_bce,
+)
 
 
 def test_segment_distance_field_is_exact():
@@ -66,6 +74,12 @@ def test_losses():
     p = torch.full_like(gt, 1.0)
     assert float(df_loss(p, gt, valid, 0.1)) == pytest.approx(0.0, abs=1e-6)  # only the gt < 5 pixel counts
     assert float(df_loss(torch.full_like(gt, 5.0), gt, valid, 0.1)) == pytest.approx(np.log(5), rel=1e-3)
+    d = torch.nn.functional.normalize(torch.randn(64, 32), dim=1)
+    assert float(info_nce(d, d, 0.05)) < 0.01  # each row is its own best match
+    assert float(info_nce(d, d[torch.randperm(64)], 0.05)) > 1.0
+    assert float(info_nce(d, d.flip(0), 0.05)) > float(info_nce(d, d, 0.05))
+    assert float(relational_kl(d, d, 0.05)) == pytest.approx(0.0, abs=1e-5)
+    assert float(relational_kl(d, torch.nn.functional.normalize(torch.randn(64, 32), dim=1), 0.05)) > 0.1
 
 
 @pytest.fixture()
@@ -128,6 +142,49 @@ def test_tiny_training_run_resumes_and_exports(tiny_setup, tmp_path):
     assert model.has_distance_field
     feats = model.extract(sample_image(96, 64))
     assert feats.distance_field.shape == (64, 96)
+
+
+def test_paired_batches_and_finetune_stage(tiny_setup, tmp_path):
+    from plloc.train.data import TrainSet
+
+    rng = np.random.default_rng(0)
+    img = sample_image(160, 120, seed=3)
+    ts = TrainSet({"a": img}, {"a": np.full(img.shape[:2], 5.0, np.float32)})
+    b = ts.batch(rng, 4, 64, HomographyParams(), pairs=True)
+    assert b["image"].shape == (4, 3, 64, 64) and b["H"].shape == (2, 3, 3)
+    # H maps crop 2k onto crop 2k+1: warping crop 0 by H reproduces crop 1 where both see the image
+    rng = np.random.default_rng(5)
+    x0, _, _, H0 = warp_sample(
+        img, np.full(img.shape[:2], 5.0, np.float32), rng, 64, HomographyParams(), False
+    )
+    x1, _, _, H1 = warp_sample(
+        img, np.full(img.shape[:2], 5.0, np.float32), rng, 64, HomographyParams(), False
+    )
+    w = cv2.warpPerspective(x0, H1 @ np.linalg.inv(H0), (64, 64), borderValue=(-1, -1, -1))
+    seen = (w >= 0).all(-1)
+    assert seen.mean() > 0.2 and np.abs(w - x1)[seen].mean() < 0.05
+    # a fine-tuning stage: a fresh run initialised from the first run's weights, with the
+    # cross-view contrastive term on warp pairs
+    Trainer(TrainConfig.from_file(tiny_setup)).train()
+    raw = json.loads(tiny_setup.read_text())
+    raw.update(
+        {"init": "run/out/last.pt", "out": "run/ft", "w_desc_nce": 1.0, "steps": 1, "max_rotation": 0.1}
+    )
+    raw.update({"perspective": 0.05, "patch_ratio": 0.9, "scale_std": 0.05, "desc_keypoints": 64})
+    ft = tmp_path / "ft.json"
+    ft.write_text(json.dumps(raw))
+    first = torch.load(tmp_path / "run" / "out" / "last.pt", weights_only=True)["model"]
+    trainer = Trainer(TrainConfig.from_file(ft))
+    assert trainer.step == 0 and all(torch.equal(first[k], v) for k, v in trainer.net.state_dict().items())
+    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params, pairs=True))
+    assert "desc_nce" in trainer.losses(batch)
+    trainer.train()
+    assert "desc_nce" in (tmp_path / "run" / "ft" / "log.csv").read_text().splitlines()[0]
+    raw["init"] = "missing.pt"
+    raw["out"] = "run/ft2"
+    ft.write_text(json.dumps(raw))
+    with pytest.raises(FileNotFoundError, match="init checkpoint not found"):
+        Trainer(TrainConfig.from_file(ft))
 
 
 def test_bad_training_config(tmp_path):

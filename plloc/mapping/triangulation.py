@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import h5py
@@ -145,6 +145,7 @@ def triangulate_scene(
     match_config: match.MatchConfig | None = None,
     lines: bool = True,
     lift_config: LiftConfig | None = None,
+    guided: bool = False,
 ) -> TriangulationResult:
     """Triangulate the points of ``images`` with the cameras and poses of ``reference``.
 
@@ -157,6 +158,12 @@ def triangulate_scene(
         max_error: Sampson error (px) of the pose-based verification.
         max_reproj_error, min_angle: COLMAP triangulation filters (px, degrees).
         lines: also lift 3D lines (``lines3d.lift_lines``) and export them.
+        guided: pose-guided point matching: with the known poses, points are matched
+            (mutual NN) only among candidates within ``max_error`` px Sampson distance
+            (``MatchConfig.epipolar_threshold``). More 3D points (fountain-P11: 1.6x)
+            but also more wrong 2-view points (synthetic scene: accuracy@2cm 96.5 % ->
+            87.6 %), so it is off by default. Lines stay unguided unless
+            ``match_config.guided`` is set (fewer 3D line tracks, 3x slower there).
     """
     images, output = Path(images), Path(output)
     output.mkdir(parents=True, exist_ok=True)
@@ -167,7 +174,17 @@ def triangulate_scene(
     poses = {im.name: pose_matrix(im) for im in rec.images.values()}
     pairs = pose_pairs(poses, num_neighbors=num_neighbors, max_angle=max_angle)
     write_pairs(output / "pairs.txt", pairs)
-    matches = match.run(feats, pairs, output / "matches.h5", match_config)
+    match_config = match_config or match.MatchConfig()
+    if guided and match_config.epipolar_threshold is None:
+        match_config = replace(match_config, epipolar_threshold=max_error)
+    by_name = {im.name: im for im in rec.images.values()}
+    matches = match.run(
+        feats,
+        pairs,
+        output / "matches.h5",
+        match_config,
+        fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
+    )
     db_path = output / "database.db"
     db = create_database(db_path, rec)
     try:

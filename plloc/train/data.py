@@ -82,19 +82,33 @@ class TrainSet:
         self.images, self.fields = images, fields
 
     def batch(
-        self, rng: np.random.Generator, batch_size: int, size: int, params: HomographyParams
+        self,
+        rng: np.random.Generator,
+        batch_size: int,
+        size: int,
+        params: HomographyParams,
+        pairs: bool = False,
     ) -> dict[str, torch.Tensor]:
-        imgs, dfs, valids = [], [], []
-        for i in rng.integers(0, len(self.names), batch_size):
+        """batch_size warped crops; with ``pairs``, crops 2k and 2k+1 are two warps of the
+        same image and ``H`` (B/2 x 3 x 3) maps crop 2k's pixels to crop 2k+1's."""
+        imgs, dfs, valids, hs = [], [], [], []
+        picks = rng.integers(0, len(self.names), batch_size // 2 if pairs else batch_size)
+        for i in np.repeat(picks, 2) if pairs else picks:
             name = self.names[i]
-            x, df, valid, _ = warp_sample(
+            x, df, valid, H = warp_sample(
                 self.images[name], self.fields[name].astype(np.float32), rng, size, params
             )
             imgs.append(x)
             dfs.append(df)
             valids.append(valid)
-        return {
+            hs.append(H)
+        out = {
             "image": torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).contiguous(),
             "df": torch.from_numpy(np.stack(dfs))[:, None],
             "df_valid": torch.from_numpy(np.stack(valids))[:, None],
         }
+        if pairs:
+            out["H"] = torch.from_numpy(
+                np.stack([hs[k + 1] @ np.linalg.inv(hs[k]) for k in range(0, len(hs), 2)])
+            )
+        return out

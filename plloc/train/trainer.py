@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from tqdm import tqdm
 
 from ..config import config_from_dict
@@ -55,6 +56,7 @@ class TrainConfig:
     df_max_side: int = 640
     df_min: float = 0.1
     out: str = "runs/upal"
+    init: str | None = None  # start a fresh run from this checkpoint's weights (fine-tuning)
     steps: int = 2000
     batch_size: int = 4
     crop: int = 256
@@ -66,6 +68,14 @@ class TrainConfig:
     w_heat: float = 1.0
     w_df: float = 1.0
     w_desc: float = 2.0
+    # relational descriptor distillation (beyond the paper): row-wise KL between the
+    # teacher's and the student's softmax(similarity / T) over one image's keypoints
+    w_desc_rel: float = 0.0
+    desc_rel_temperature: float = 0.05
+    # cross-view contrastive loss (beyond the paper): batches of warp pairs, InfoNCE
+    # between the student's descriptors at its keypoints and at their GT projections
+    w_desc_nce: float = 0.0
+    desc_nce_temperature: float = 0.05
     desc_keypoints: int = 1000
     nms_radius: int = 2
     max_rotation: float = 0.8
@@ -96,6 +106,7 @@ class TrainConfig:
         conf.desc_teacher = rel(conf.desc_teacher)
         conf.heat_teachers = [rel(p) for p in conf.heat_teachers]
         conf.df_cache, conf.out = rel(conf.df_cache), rel(conf.out)
+        conf.init = None if conf.init is None else rel(conf.init)
         return conf
 
     @classmethod
@@ -138,6 +149,31 @@ def df_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, df_min: f
     pn = -torch.log(pred / DF_RADIUS + 1e-6)
     gn = -torch.log(gt.clamp(min=df_min) / DF_RADIUS + 1e-6)
     return (pn - gn).abs()[mask].mean()
+
+
+def relational_kl(student: torch.Tensor, teacher: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Mean over keypoints of KL(teacher || student) between the rows of
+    softmax(D D^T / T) of one image's descriptors (N x D each), self-similarity excluded:
+    how much each keypoint resembles the others, i.e. distinctiveness."""
+    n = len(student)
+    if n < 2:
+        return student.sum() * 0
+    eye = torch.eye(n, dtype=torch.bool, device=student.device)
+    ls = torch.log_softmax((student @ student.T / temperature).masked_fill(eye, -1e4), dim=1)
+    lt = torch.log_softmax((teacher @ teacher.T / temperature).masked_fill(eye, -1e4), dim=1)
+    return (lt.exp() * (lt - ls)).sum(1).mean()
+
+
+def warp_torch(H: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    p = torch.cat([pts, torch.ones_like(pts[:, :1])], 1) @ H.T
+    return p[:, :2] / p[:, 2:3]
+
+
+def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Symmetric InfoNCE: row i of a (N x D) should match row i of b and no other."""
+    logits = a @ b.T / temperature
+    target = torch.arange(len(a), device=a.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
 def _load_teacher(path: str, device: torch.device) -> UPAL:
@@ -209,6 +245,14 @@ class Trainer:
     def _resume(self) -> None:
         last = self.out / "last.pt"
         if not last.is_file():
+            if self.conf.init is not None:
+                if not Path(self.conf.init).is_file():
+                    raise FileNotFoundError(
+                        f"init checkpoint not found: {self.conf.init}. Fix 'init' in the config."
+                    )
+                init = torch.load(self.conf.init, map_location="cpu", weights_only=True)
+                self.net.load_state_dict(init["model"])
+                tqdm.write(f"Initialised the model from {self.conf.init}.")
             return
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
         self.net.load_state_dict(ckpt["model"])
@@ -249,8 +293,10 @@ class Trainer:
         with _autocast(self.device, conf.precision):
             out = self.net.forward_dense(image)
             descs, tdescs = [], []
+            self._last_kpts = []
             for b in range(image.shape[0]):
                 kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
+                self._last_kpts.append(kpts.detach().float())
                 descs.append(self.net.descriptor_branch(out.features[b], kpts))
                 with torch.no_grad():
                     tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
@@ -259,7 +305,33 @@ class Trainer:
         d, td = torch.cat(descs).float(), torch.cat(tdescs).float()
         desc = (d - td).abs().sum(1).mean() if len(d) else heat * 0
         total = conf.w_heat * heat + conf.w_df * dfl + conf.w_desc * desc
-        return {"total": total, "heat": heat, "df": dfl, "desc": desc}
+        out_losses = {"total": total, "heat": heat, "df": dfl, "desc": desc}
+        if conf.w_desc_nce > 0 and "H" in batch:
+            nce = []
+            for k in range(0, image.shape[0] - 1, 2):
+                kp = self._last_kpts[k]
+                proj = warp_torch(batch["H"][k // 2].to(kp), kp)
+                r = conf.nms_radius
+                inside = ((proj >= r) & (proj <= image.shape[-1] - 1 - r)).all(1)
+                if inside.sum() < 2:
+                    continue
+                with _autocast(self.device, conf.precision):
+                    db = self.net.descriptor_branch(out.features[k + 1], proj[inside])
+                nce.append(info_nce(descs[k][inside].float(), db.float(), conf.desc_nce_temperature))
+            if nce:
+                n = torch.stack(nce).mean()
+                out_losses["total"] = out_losses["total"] + conf.w_desc_nce * n
+                out_losses["desc_nce"] = n
+        if conf.w_desc_rel > 0:
+            rel = torch.stack(
+                [
+                    relational_kl(s.float(), t.float(), conf.desc_rel_temperature)
+                    for s, t in zip(descs, tdescs, strict=True)
+                ]
+            ).mean()
+            out_losses["total"] = total + conf.w_desc_rel * rel
+            out_losses["desc_rel"] = rel
+        return out_losses
 
     # ---- evaluation -------------------------------------------------------------------
     @torch.no_grad()
@@ -312,7 +384,11 @@ class Trainer:
         while self.step < conf.steps:
             for g in self.opt.param_groups:
                 g["lr"] = lr_at(self.step, conf)
-            batch = self._to_device(self.train_set.batch(self.rng, conf.batch_size, conf.crop, self.params))
+            batch = self._to_device(
+                self.train_set.batch(
+                    self.rng, conf.batch_size, conf.crop, self.params, pairs=conf.w_desc_nce > 0
+                )
+            )
             t0 = time.time()
             loss = self.losses(batch)
             self.opt.zero_grad(set_to_none=True)
