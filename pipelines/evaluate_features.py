@@ -102,7 +102,7 @@ def main() -> None:
     (m_mma, m_auc), (r_mma, r_auc) = summary["model"], summary["ALIKED-n16"]
     ratios = [m_mma / max(r_mma, 1e-9)] + [m / max(r, 1e-9) for m, r in zip(m_auc, r_auc, strict=True)]
     print(
-        "ratio model / ALIKED-n16: MMA {:.2f}, AUC@1 {:.2f}, AUC@3 {:.2f}, AUC@5 {:.2f} (bar >= 0.9)".format(
+        "ratio model / ALIKED-n16: MMA {:.3f}, AUC@1 {:.3f}, AUC@3 {:.3f}, AUC@5 {:.3f} (bar >= 0.9)".format(
             *ratios
         )
     )
