@@ -14,7 +14,7 @@ import argparse
 import zipfile
 from pathlib import Path
 
-from plloc.datasets.download import extract, fetch
+from plloc.datasets.download import fetch_and_extract
 from plloc.datasets.sevenscenes import SCENES
 
 BASE_URL = "https://download.microsoft.com/download/2/8/5/28564B23-0828-408F-8631-23B1EFF1DAC8"
@@ -25,18 +25,21 @@ def download(root: Path, scenes: list[str], base_url: str = BASE_URL, keep_archi
     if unknown:
         raise SystemExit(f"Unknown 7-Scenes scene(s) {unknown}; choose from {SCENES}.")
     for scene in scenes:
-        marker = root / scene / ".done"
-        if marker.is_file():
-            continue
-        arc = fetch(f"{base_url.rstrip('/')}/{scene}.zip", root / "archives" / f"{scene}.zip")
-        extract(arc, root)
-        for inner in sorted((root / scene).glob("seq-*.zip")):
-            with zipfile.ZipFile(inner) as zf:
-                zf.extractall(root / scene)
-            inner.unlink()
-        marker.write_text("ok\n")
-        if not keep_archives:
-            arc.unlink()
+
+        def unpack_sequences(scene_dir: Path = root / scene) -> None:
+            for inner in sorted(scene_dir.glob("seq-*.zip")):
+                with zipfile.ZipFile(inner) as zf:
+                    zf.extractall(scene_dir)
+                inner.unlink()
+
+        fetch_and_extract(
+            f"{base_url.rstrip('/')}/{scene}.zip",
+            root / "archives" / f"{scene}.zip",
+            root,
+            root / scene / ".done",
+            keep_archives,
+            after=unpack_sequences,
+        )
 
 
 def main() -> None:

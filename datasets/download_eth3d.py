@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from plloc.datasets.download import extract, fetch
+from plloc.datasets.download import fetch_and_extract
 from plloc.datasets.eth3d import TRAINING_SCENES
 
 BASE_URL = "https://www.eth3d.net/data"
@@ -27,19 +27,16 @@ def download(root: Path, scenes: list[str], base_url: str = BASE_URL, keep_archi
     unknown = sorted(set(scenes) - set(TRAINING_SCENES))
     if unknown:
         raise SystemExit(f"Unknown ETH3D training scene(s) {unknown}; choose from {TRAINING_SCENES}.")
-    archives = root / "archives"
     for scene in scenes:
         for part in PARTS:
             name = f"{scene}_{part}.7z"
-            marker = root / scene / f".{part}.done"
-            if marker.is_file():
-                continue
-            arc = fetch(f"{base_url.rstrip('/')}/{name}", archives / name)
-            extract(arc, root)
-            marker.parent.mkdir(parents=True, exist_ok=True)
-            marker.write_text("ok\n")
-            if not keep_archives:
-                arc.unlink()
+            fetch_and_extract(
+                f"{base_url.rstrip('/')}/{name}",
+                root / "archives" / name,
+                root,
+                root / scene / f".{part}.done",
+                keep_archives,
+            )
 
 
 def main() -> None:

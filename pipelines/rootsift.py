@@ -30,16 +30,17 @@ def rootsift(path: Path, n: int = 2048) -> tuple[np.ndarray, np.ndarray]:
     return np.array([p.pt for p in k], np.float64) + 0.5, d  # OpenCV -> COLMAP pixels
 
 
-def mnn_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8) -> np.ndarray:
-    """Mutual NN + Lowe ratio test (plloc's point matcher), K x 2 indices."""
-    return match_points(d0, d1, ratio=ratio)[0].astype(np.int64)
+def mnn_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8, candidates=None) -> np.ndarray:
+    """Mutual NN + Lowe ratio test (plloc's point matcher), K x 2 indices; ``candidates``
+    (N0 x N1 bool) restricts the search as in ``plloc.matching.match_points``."""
+    return match_points(d0, d1, ratio=ratio, candidates=candidates)[0].astype(np.int64)
 
 
 def triangulate_rootsift(
     rec: pycolmap.Reconstruction, image_dir: Path, pairs, out: Path, feats: dict, guided: bool = False
 ):
     """guided: match among the candidates within 4 px Sampson distance of the known poses
-    (what ``plloc triangulate`` does by default) instead of over all keypoints."""
+    (what ``plloc triangulate --guided`` does) instead of over all keypoints."""
     by_name = {im.name: im for im in rec.images.values()}
     out.mkdir(parents=True, exist_ok=True)
     db = create_database(out / "database.db", rec)
@@ -48,7 +49,7 @@ def triangulate_rootsift(
     for a, b in pairs:
         F = fundamental_from_poses(rec, by_name[a], by_name[b])
         cand = sampson_mask(feats[a][0], feats[b][0], F, 4.0) if guided else None
-        m = match_points(feats[a][1], feats[b][1], ratio=0.8, candidates=cand)[0].astype(np.int64)
+        m = mnn_ratio(feats[a][1], feats[b][1], candidates=cand)
         inl = sampson_error(F, feats[a][0][m[:, 0]], feats[b][0][m[:, 1]]) <= 4.0
         write_two_view(db, by_name[a].image_id, by_name[b].image_id, m, inl)
     db.close()

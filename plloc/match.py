@@ -71,19 +71,19 @@ def match_pair(
     pixels); used when ``config.epipolar_threshold`` is set.
     """
     conf = config or MatchConfig()
-    pcand = lcand = None
-    if conf.epipolar_threshold is not None:
+    known = conf.epipolar_threshold is not None
+    pcand = None
+    if known:
         if F is None:
             raise ValueError("epipolar_threshold is set but no fundamental matrix was given for the pair.")
         pcand = sampson_mask(f0.keypoints, f1.keypoints, F, conf.epipolar_threshold)
-        if conf.guided and len(f0.lines) and len(f1.lines):
-            lcand = guided_line_mask(f0.lines, f1.lines, ("fundamental", F))
     pm, ps = match_points(
         f0.descriptors, f1.descriptors, ratio=conf.ratio, min_similarity=conf.min_similarity, candidates=pcand
     )
-    cand = lcand
-    if conf.guided and cand is None and len(f0.lines) and len(f1.lines):
-        cand = guided_line_mask(f0.lines, f1.lines, two_view_geometry(f0.keypoints, f1.keypoints, pm))
+    cand = None
+    if conf.guided and len(f0.lines) and len(f1.lines):
+        geometry = ("fundamental", F) if known else two_view_geometry(f0.keypoints, f1.keypoints, pm)
+        cand = guided_line_mask(f0.lines, f1.lines, geometry)
     lm, ls, lf = match_lines(f0.line_descriptors, f1.line_descriptors, candidates=cand, **conf.lines)
     return {"point_matches": pm, "point_scores": ps, "line_matches": lm, "line_scores": ls, "line_flips": lf}
 

@@ -191,7 +191,7 @@ def test_download_resumes_and_extracts(tmp_path):
     """Download code on a local file:// fixture (no network)."""
     import tarfile
 
-    from plloc.datasets.download import extract, fetch
+    from plloc.datasets.download import extract, fetch, fetch_and_extract
 
     src = tmp_path / "src"
     (src / "scene" / "images").mkdir(parents=True)
@@ -209,6 +209,13 @@ def test_download_resumes_and_extracts(tmp_path):
     assert (out / "scene" / "images" / "a.txt").read_text() == "hello"
     with pytest.raises(ConnectionError, match="Cannot download"):
         fetch((tmp_path / "missing.7z").as_uri(), tmp_path / "x.7z")
+    # once per archive, behind a marker; the archive is removed after unpacking
+    calls = []
+    args = (arc.as_uri(), tmp_path / "dl2" / "s.tar.gz", tmp_path / "d2", tmp_path / "d2" / ".done")
+    assert fetch_and_extract(*args, after=lambda: calls.append(1))
+    assert (tmp_path / "d2" / "scene" / "images" / "a.txt").is_file() and calls == [1]
+    assert not (tmp_path / "dl2" / "s.tar.gz").exists()
+    assert not fetch_and_extract(*args, after=lambda: calls.append(1)) and calls == [1]
 
 
 def test_point_guided_proposals_rescue_degenerate_lines():

@@ -19,7 +19,6 @@ from plloc.train.trainer import (
     df_loss,
     export_weights,
     info_nce,
-    relational_kl,
     weighted_bce,
 )
 
@@ -78,8 +77,6 @@ def test_losses():
     assert float(info_nce(d, d, 0.05)) < 0.01  # each row is its own best match
     assert float(info_nce(d, d[torch.randperm(64)], 0.05)) > 1.0
     assert float(info_nce(d, d.flip(0), 0.05)) > float(info_nce(d, d, 0.05))
-    assert float(relational_kl(d, d, 0.05)) == pytest.approx(0.0, abs=1e-5)
-    assert float(relational_kl(d, torch.nn.functional.normalize(torch.randn(64, 32), dim=1), 0.05)) > 0.1
 
 
 @pytest.fixture()

@@ -3,7 +3,8 @@
 ``fetch(url, dest)`` streams into ``dest.part`` (resuming a partial file with an HTTP
 Range request when the server allows it) and renames it when complete; ``extract``
 unpacks zip/tar archives with the standard library and ``.7z`` archives with the ``7z``
-tool (p7zip) when it is on PATH. Nothing here runs in the test suite against the
+tool (p7zip) when it is on PATH; ``fetch_and_extract`` does both once per archive, behind a
+marker file, so a killed run resumes where it stopped. Nothing here runs in the test suite against the
 network: tests use ``file://`` URLs.
 """
 
@@ -13,6 +14,7 @@ import os
 import shutil
 import subprocess
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 from tqdm import tqdm
@@ -66,3 +68,29 @@ def extract(archive: str | Path, dest: str | Path) -> Path:
     else:
         shutil.unpack_archive(str(archive), str(dest))
     return dest
+
+
+def fetch_and_extract(
+    url: str,
+    archive: str | Path,
+    dest: str | Path,
+    marker: str | Path,
+    keep_archive: bool = False,
+    after: Callable[[], None] | None = None,
+) -> bool:
+    """Download ``url`` to ``archive`` and unpack it into ``dest``, unless ``marker``
+    exists; ``after`` runs once the archive is unpacked (e.g. inner archives), then the
+    marker is written and the archive removed (unless ``keep_archive``). Returns whether
+    anything was done."""
+    marker = Path(marker)
+    if marker.is_file():
+        return False
+    arc = fetch(url, archive)
+    extract(arc, dest)
+    if after is not None:
+        after()
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text("ok\n")
+    if not keep_archive:
+        arc.unlink()
+    return True

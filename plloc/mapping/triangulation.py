@@ -161,8 +161,8 @@ def triangulate_scene(
         guided: pose-guided point matching: with the known poses, points are matched
             (mutual NN) only among candidates within ``max_error`` px Sampson distance
             (``MatchConfig.epipolar_threshold``). More 3D points (fountain-P11: 1.6x)
-            but also more wrong 2-view points (synthetic scene: accuracy@2cm 96.5 % ->
-            87.6 %), so it is off by default. Lines stay unguided unless
+            but also more wrong 2-view points (synthetic scene: accuracy@2cm 97.3 % ->
+            89.3 %; README, *Benchmarks*), so it is off by default. Lines stay unguided unless
             ``match_config.guided`` is set (fewer 3D line tracks, 3x slower there).
     """
     images, output = Path(images), Path(output)

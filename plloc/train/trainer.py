@@ -68,10 +68,6 @@ class TrainConfig:
     w_heat: float = 1.0
     w_df: float = 1.0
     w_desc: float = 2.0
-    # relational descriptor distillation (beyond the paper): row-wise KL between the
-    # teacher's and the student's softmax(similarity / T) over one image's keypoints
-    w_desc_rel: float = 0.0
-    desc_rel_temperature: float = 0.05
     # cross-view contrastive loss (beyond the paper): batches of warp pairs, InfoNCE
     # between the student's descriptors at its keypoints and at their GT projections
     w_desc_nce: float = 0.0
@@ -149,19 +145,6 @@ def df_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, df_min: f
     pn = -torch.log(pred / DF_RADIUS + 1e-6)
     gn = -torch.log(gt.clamp(min=df_min) / DF_RADIUS + 1e-6)
     return (pn - gn).abs()[mask].mean()
-
-
-def relational_kl(student: torch.Tensor, teacher: torch.Tensor, temperature: float) -> torch.Tensor:
-    """Mean over keypoints of KL(teacher || student) between the rows of
-    softmax(D D^T / T) of one image's descriptors (N x D each), self-similarity excluded:
-    how much each keypoint resembles the others, i.e. distinctiveness."""
-    n = len(student)
-    if n < 2:
-        return student.sum() * 0
-    eye = torch.eye(n, dtype=torch.bool, device=student.device)
-    ls = torch.log_softmax((student @ student.T / temperature).masked_fill(eye, -1e4), dim=1)
-    lt = torch.log_softmax((teacher @ teacher.T / temperature).masked_fill(eye, -1e4), dim=1)
-    return (lt.exp() * (lt - ls)).sum(1).mean()
 
 
 def warp_torch(H: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
@@ -292,11 +275,10 @@ class Trainer:
         target, tfn = self._teacher_targets(image)
         with _autocast(self.device, conf.precision):
             out = self.net.forward_dense(image)
-            descs, tdescs = [], []
-            self._last_kpts = []
+            descs, tdescs, keypoints = [], [], []
             for b in range(image.shape[0]):
                 kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
-                self._last_kpts.append(kpts.detach().float())
+                keypoints.append(kpts.detach().float())
                 descs.append(self.net.descriptor_branch(out.features[b], kpts))
                 with torch.no_grad():
                     tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
@@ -309,7 +291,7 @@ class Trainer:
         if conf.w_desc_nce > 0 and "H" in batch:
             nce = []
             for k in range(0, image.shape[0] - 1, 2):
-                kp = self._last_kpts[k]
+                kp = keypoints[k]
                 proj = warp_torch(batch["H"][k // 2].to(kp), kp)
                 r = conf.nms_radius
                 inside = ((proj >= r) & (proj <= image.shape[-1] - 1 - r)).all(1)
@@ -322,15 +304,6 @@ class Trainer:
                 n = torch.stack(nce).mean()
                 out_losses["total"] = out_losses["total"] + conf.w_desc_nce * n
                 out_losses["desc_nce"] = n
-        if conf.w_desc_rel > 0:
-            rel = torch.stack(
-                [
-                    relational_kl(s.float(), t.float(), conf.desc_rel_temperature)
-                    for s, t in zip(descs, tdescs, strict=True)
-                ]
-            ).mean()
-            out_losses["total"] = total + conf.w_desc_rel * rel
-            out_losses["desc_rel"] = rel
         return out_losses
 
     # ---- evaluation -------------------------------------------------------------------
