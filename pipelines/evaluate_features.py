@@ -65,10 +65,13 @@ def main() -> None:
     ap.add_argument("--reference", default=str(SHARED / "teachers" / "aliked-n16.pth"))
     ap.add_argument("--side", type=int, default=800)
     ap.add_argument("--max-keypoints", type=int, default=1024)
+    ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
     args = ap.parse_args()
     models = {
-        "model": plloc.load_model(args.weights, max_keypoints=args.max_keypoints),
-        "ALIKED-n16": plloc.load_model(args.reference, max_keypoints=args.max_keypoints),
+        "model": plloc.load_model(args.weights, max_keypoints=args.max_keypoints, precision=args.precision),
+        "ALIKED-n16": plloc.load_model(
+            args.reference, max_keypoints=args.max_keypoints, precision=args.precision
+        ),
     }
     print(f"model: {args.weights or 'embedded'}; DF head: {models['model'].has_distance_field}")
     pts = {k: {"mma": [], "herr": []} for k in models}
@@ -99,6 +102,8 @@ def main() -> None:
             + f"{np.mean(r['mma']):>8.3f} | "
             + " / ".join(f"{x:.3f}" for x in auc)
         )
+    for name, r in pts.items():
+        print(f"  {name} homography corner error (px): " + ", ".join(f"{e:.2f}" for e in r["herr"]))
     (m_mma, m_auc), (r_mma, r_auc) = summary["model"], summary["ALIKED-n16"]
     ratios = [m_mma / max(r_mma, 1e-9)] + [m / max(r, 1e-9) for m, r in zip(m_auc, r_auc, strict=True)]
     print(

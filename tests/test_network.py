@@ -177,3 +177,29 @@ def test_embedded_weights_load_verified_and_detect_lines(monkeypatch, tmp_path):
     monkeypatch.setattr(weights, "EMBEDDED_DIR", tmp_path / "w")
     with pytest.raises(ValueError, match="Checksum mismatch"):
         plloc.load_model()
+
+
+def test_bf16_scores_have_no_plateaus():
+    """Scores stay fp32 under bf16 autocast: bf16 rounds strong corners to exactly 1.0,
+    NMS keeps such plateaus whole and soft-argmax stacks their keypoints on one spot."""
+    from scipy.spatial import cKDTree
+
+    from plloc import synthetic
+
+    torch.manual_seed(0)
+    net = UPAL().eval()
+    feats = torch.randn(1, 128, 40, 40) * 4
+    with torch.no_grad():
+        ref = net.keypoint_and_junction_branch(feats)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = net.keypoint_and_junction_branch(feats)
+    assert low.dtype == torch.float32
+    assert (low - ref).abs().max() < 0.02  # only the 128 -> 8 projection runs in bf16
+
+    scene = synthetic.make_scene(0)
+    R, t = synthetic.camera_path(3, 0)[1]
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    img, _ = synthetic.render(scene, K, R, t, 640, 480)
+    kpts = plloc.load_model(max_keypoints=2048).extract(img).keypoints  # bf16 where supported
+    d, _ = cKDTree(kpts).query(kpts, 2)
+    assert (d[:, 1] < 1.0).mean() < 0.01  # 28 % before the fix, 0 % after
