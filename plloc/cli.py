@@ -261,6 +261,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             model,
             lines=not args.no_lines,
             num_retrieved=args.num_retrieved,
+            depth_dir=args.depth,
         )
         _print_table(table)
         print(f"Poses written to {args.output}")
@@ -436,6 +437,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--retrieval", default=None, help="pairs file 'query db_image' (default: plloc VLAD)")
     p.add_argument("--num-retrieved", type=int, default=10)
     p.add_argument("--no-lines", action="store_true", help="points only")
+    p.add_argument(
+        "--depth",
+        default=None,
+        help="with --scene: folder of depth maps registered to the colour images "
+        "(seq-XX/frame-XXXXXX.depth.png, mm) to depth-correct the map points",
+    )
     p.add_argument("--weights", default=None, help="default: the embedded model")
     p.add_argument("--max-keypoints", type=int, default=2048)
     p.add_argument("-o", "--output", required=True, help="output folder (--scene) or poses.txt (--map)")

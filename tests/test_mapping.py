@@ -10,8 +10,6 @@ from plloc.mapping.export import read_tracks, write_obj, write_ply_lines, write_
 from plloc.mapping.lines3d import LiftConfig, View, lift_lines, track_errors
 from plloc.synthetic import DEFAULT_K, backproject, camera_path, look_at, make_scene, render, write_7scenes
 
-from .conftest import shared_path
-
 
 def test_render_is_exact_and_deterministic():
     scene = make_scene(0)
@@ -124,15 +122,14 @@ def test_eth3d_helpers(tmp_path):
 
 
 def test_triangulation_on_synthetic_eth3d(tmp_path):
-    """Known-pose triangulation + line lifting end to end (ALIKED-n16 weights from ../shared)."""
+    """Known-pose triangulation + line lifting end to end with the embedded model."""
     import plloc
     from plloc.mapping.triangulation import triangulate_scene
     from plloc.synthetic import write_eth3d
 
-    weights = shared_path("teachers", "aliked-n16.pth")
     write_eth3d(tmp_path / "eth3d", n_images=8, n_scan=500_000)
     images, ref = scene_paths(tmp_path / "eth3d", "synthetic")
-    model = plloc.load_model(weights, max_keypoints=1024, device="cpu")
+    model = plloc.load_model(max_keypoints=1024, device="cpu")
     res = triangulate_scene(images, ref, tmp_path / "out", model=model)
     s = res.summary()
     assert s["points3D"] > 500 and s["median_reprojection_error"] < 1.0
@@ -161,7 +158,7 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
     sfm = reconstruct(
         images,
         tmp_path / "sfm",
-        model=plloc.load_model(max_keypoints=1024, device="cpu"),
+        model=model,
         camera_model="PINHOLE",
         camera_params=[1050, 1050, 640, 480],
         camera_mode="single",
@@ -271,3 +268,44 @@ def test_triangulate_cli_errors(tmp_path):
         "reconstruct", "--images", tmp_path, "-o", tmp_path / "o", "--camera-params", "a,b", check=False
     )
     assert proc.returncode == 2 and "comma-separated numbers" in proc.stderr
+
+
+def _surface_distance(scene, pts: np.ndarray) -> np.ndarray:
+    """Exact distance of each point to the nearest quad of a synthetic scene."""
+    best = np.full(len(pts), np.inf)
+    for q in scene.quads:
+        n = np.cross(q.u, q.v)
+        n /= np.linalg.norm(n)
+        rel = pts - q.origin
+        a = np.clip(rel @ q.u / (q.u @ q.u), 0, 1)
+        b = np.clip(rel @ q.v / (q.v @ q.v), 0, 1)
+        closest = q.origin + a[:, None] * q.u + b[:, None] * q.v
+        best = np.minimum(best, np.linalg.norm(pts - closest, axis=1))
+    return best
+
+
+def test_depth_corrected_map_points(tmp_path):
+    """Registered depth moves triangulated points onto the true surfaces."""
+    import plloc
+    from plloc.datasets.localize_7scenes import build_map
+    from plloc.mapping.depth import read_depth_png
+    from plloc.synthetic import write_7scenes
+
+    root = tmp_path / "7scenes"
+    write_7scenes(root / "synth", n_train=8, n_test=1)
+    model = plloc.load_model(max_keypoints=1024, device="cpu")
+    errs = {}
+    for label, depth in (("triangulated", None), ("depth", root / "synth")):
+        m = build_map(root, "synth", tmp_path / label, model, depth_dir=depth)
+        import pycolmap
+
+        rec = pycolmap.Reconstruction(str(m / "model"))
+        errs[label] = _surface_distance(make_scene(0), np.array([p.xyz for p in rec.points3D.values()]))
+        assert rec.num_points3D() > 200
+    # depth PNGs hold millimetres: corrected points sit within ~1 mm of the surfaces
+    assert np.median(errs["depth"]) < 0.002 < np.median(errs["triangulated"])
+    assert (errs["depth"] < 0.01).mean() > 0.99
+    d = read_depth_png(root / "synth" / "seq-01" / "frame-000000.depth.png")
+    assert d.dtype == np.float32 and d.shape == (480, 640) and d.max() < 20
+    with pytest.raises(FileNotFoundError, match="Depth folder"):
+        build_map(root, "synth", tmp_path / "bad", model, depth_dir=tmp_path / "nope")

@@ -31,6 +31,7 @@ from .colmap import (
     triangulate,
     write_two_view,
 )
+from .depth import correct_points_with_depth
 from .export import top_view_png, write_obj, write_ply_lines, write_ply_points, write_tracks
 from .lines3d import LiftConfig, lift_lines, track_errors, views_from_reconstruction
 
@@ -146,6 +147,7 @@ def triangulate_scene(
     lines: bool = True,
     lift_config: LiftConfig | None = None,
     guided: bool = False,
+    depth=None,
 ) -> TriangulationResult:
     """Triangulate the points of ``images`` with the cameras and poses of ``reference``.
 
@@ -164,6 +166,9 @@ def triangulate_scene(
             but also more wrong 2-view points (synthetic scene: accuracy@2cm 97.3 % ->
             89.3 %; README, *Benchmarks*), so it is off by default. Lines stay unguided unless
             ``match_config.guided`` is set (fewer 3D line tracks, 3x slower there).
+        depth: optional ``name -> H x W depth (m) or None`` of depth maps registered to
+            the images: points are moved onto the measured depth before line lifting
+            (``plloc.mapping.depth.correct_points_with_depth``).
     """
     images, output = Path(images), Path(output)
     output.mkdir(parents=True, exist_ok=True)
@@ -196,7 +201,11 @@ def triangulate_scene(
     tmp = output / "model.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     tri = triangulate(rec, db_path, images, tmp, max_reproj_error, min_angle)
-    tri.write_text(str(tmp))
+    if depth is not None:
+        stats = correct_points_with_depth(tri, depth)
+        logger.info("Depth correction: %s", stats)
+    tri.write(str(tmp))  # binary (pycolmap wrote it before the correction) ...
+    tri.write_text(str(tmp))  # ... and text, the same model
     final = output / "model"
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
