@@ -309,3 +309,13 @@ def test_depth_corrected_map_points(tmp_path):
     assert d.dtype == np.float32 and d.shape == (480, 640) and d.max() < 20
     with pytest.raises(FileNotFoundError, match="Depth folder"):
         build_map(root, "synth", tmp_path / "bad", model, depth_dir=tmp_path / "nope")
+
+
+def test_sample_depth_is_bilinear_except_across_edges():
+    from plloc.mapping.depth import sample_depth
+
+    depth = np.array([[2.0, 2.02, 5.0], [2.0, 2.02, 5.0]], np.float32)
+    # COLMAP pixels: (1.0, 1.0) is halfway between the centres of columns 0 and 1
+    d = sample_depth(depth, np.array([[1.0, 1.0], [0.5, 0.5], [1.9, 1.0], [2.2, 1.0]]))
+    assert d[0] == pytest.approx(2.01, abs=1e-6) and d[1] == pytest.approx(2.0)
+    assert d[2] == pytest.approx(2.02) and d[3] == pytest.approx(5.0)  # nearest across the edge

@@ -9,8 +9,8 @@ valid depth sample are kept as triangulated.
 Raw 7-Scenes ``.depth.png`` frames come from the Kinect depth camera and are *not*
 registered to the colour camera; use rendered/registered depth (e.g. the depth maps hloc
 renders from the 7-Scenes reconstructions) or plloc's synthetic scenes, whose depth is
-exact. Pixel convention: COLMAP's (centre of the top-left pixel at (0.5, 0.5)); the depth
-value of keypoint (x, y) is read at pixel (floor(y), floor(x)).
+exact. Pixel convention: COLMAP's (centre of the top-left pixel at (0.5, 0.5)); depth is
+interpolated bilinearly between pixel centres except across depth edges.
 """
 
 from __future__ import annotations
@@ -35,6 +35,24 @@ def read_depth_png(path: str | Path, scale: float = 1000.0, invalid: int = 65535
     out = d.astype(np.float32) / scale
     out[(d == 0) | (d == invalid)] = 0
     return out
+
+
+def sample_depth(depth: np.ndarray, xy: np.ndarray, max_spread: float = 0.02) -> np.ndarray:
+    """Depth at COLMAP pixel coordinates: bilinear between the 4 nearest pixel centres when
+    all are valid and within ``max_spread`` (relative) of each other, else the nearest
+    pixel's value (no blending across depth edges); 0 = invalid."""
+    h, w = depth.shape
+    u, v = xy[:, 0] - 0.5, xy[:, 1] - 0.5  # pixel-index coordinates
+    c0 = np.clip(np.floor(u).astype(int), 0, w - 2)
+    r0 = np.clip(np.floor(v).astype(int), 0, h - 2)
+    a, b = np.clip(u - c0, 0, 1), np.clip(v - r0, 0, 1)
+    q = np.stack([depth[r0, c0], depth[r0, c0 + 1], depth[r0 + 1, c0], depth[r0 + 1, c0 + 1]], 1)
+    q = q.astype(np.float64)
+    wts = np.stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b], 1)
+    lo, hi = q.min(1), q.max(1)
+    smooth = (lo > 0) & (hi - lo <= max_spread * np.maximum(lo, 1e-9))
+    nearest = q[np.arange(len(q)), np.argmax(wts, 1)]
+    return np.where(smooth, (q * wts).sum(1), nearest)
 
 
 def correct_points_with_depth(
@@ -71,9 +89,7 @@ def correct_points_with_depth(
             continue
         xy = np.array([o[0] for o in obs], np.float64)
         ids = [o[1] for o in obs]
-        col = np.clip(np.floor(xy[:, 0]).astype(int), 0, cam.width - 1)
-        row = np.clip(np.floor(xy[:, 1]).astype(int), 0, cam.height - 1)
-        d = depth[row, col].astype(np.float64)
+        d = sample_depth(depth, xy)
         T = pose_matrix(im)
         R, t = T[:, :3], T[:, 3]
         rays = np.c_[np.asarray(cam.cam_from_img(xy)), np.ones(len(xy))]
