@@ -162,9 +162,9 @@ def triangulate_scene(
         lines: also lift 3D lines (``lines3d.lift_lines``) and export them.
         guided: pose-guided point matching: with the known poses, points are matched
             (mutual NN) only among candidates within ``max_error`` px Sampson distance
-            (``MatchConfig.epipolar_threshold``). More 3D points (fountain-P11: 1.6x)
-            but also more wrong 2-view points (synthetic scene: accuracy@2cm 97.3 % ->
-            89.3 %; README, *Benchmarks*), so it is off by default. Lines stay unguided unless
+            (``MatchConfig.epipolar_threshold``). More 3D points (fountain-P11: 1.3x)
+            but also more wrong 2-view points (synthetic scene: accuracy@2cm 96.9 % ->
+            89.2 %; README, *Benchmarks*), so it is off by default. Lines stay unguided unless
             ``match_config.guided`` is set (fewer 3D line tracks, 3x slower there).
         depth: optional ``name -> H x W depth (m) or None`` of depth maps registered to
             the images: points are moved onto the measured depth before line lifting
