@@ -2,6 +2,7 @@
 and the TUM fr2_desk sequence (even frames map, odd frames query), plus per-query time.
 
     python pipelines/benchmark_localization.py [--weights W] [--out /tmp/plloc_loc] [--loo]
+        [--query-resize 1024]
 
 fountain-P11: plloc (map with `plloc triangulate`'s code from the GT poses of the even
 images; queries localized against all map images) vs OpenCV RootSIFT (2048 features, same
@@ -9,6 +10,8 @@ map protocol, pycolmap.estimate_and_refine_absolute_pose); ``--loo`` adds the le
 out over all 11 images for plloc. TUM: images undistorted with the published calibration
 (cv2.undistort, same K), GT camera-to-world poses inverted; recall at (5 cm, 5 deg) for
 points only and points + lines. Query time = extraction + retrieval + matching + pose.
+``--query-resize N`` adds fountain rows with the queries seen by the network at N px long
+side (the map stays at full resolution), as ``plloc localize --resize N`` does.
 """
 
 from __future__ import annotations
@@ -38,12 +41,18 @@ FOUNTAIN = SHARED / "multiview" / "fountain-P11"
 TUM = SHARED / "sequences" / "tum_fr2_desk"
 
 
-def plloc_map_and_localize(model, image_dir, poses, camera, map_names, query_names, out, use_lines=True):
+def plloc_map_and_localize(
+    model, image_dir, poses, camera, map_names, query_names, out, use_lines=True, query_model=None
+):
     ref = out / "reference"
     shutil.rmtree(out, ignore_errors=True)
     reference_model({n: poses[n] for n in map_names}, camera, ref)
     triangulate_scene(image_dir, ref, out / "map", model=model)
     lmap = LocalizationMap.load(out / "map")
+    return localize_queries(query_model or model, lmap, image_dir, camera, map_names, query_names, use_lines)
+
+
+def localize_queries(model, lmap, image_dir, camera, map_names, query_names, use_lines=True):
     t = time.perf_counter()
     res = {}
     for lines in [False, True] if use_lines else [False]:
@@ -59,7 +68,7 @@ def plloc_map_and_localize(model, image_dir, poses, camera, map_names, query_nam
     return res, per_query
 
 
-def fountain(model, out: Path, loo: bool) -> None:
+def fountain(model, out: Path, loo: bool, query_resize: int | None = None, weights=None) -> None:
     rec = pycolmap.Reconstruction(str(FOUNTAIN / "sparse_gt"))
     cam = rec.cameras[next(iter(rec.images.values())).camera_id]
     camera = {"model": cam.model.name, "width": cam.width, "height": cam.height, "params": list(cam.params)}
@@ -74,6 +83,16 @@ def fountain(model, out: Path, loo: bool) -> None:
             for n in odd
         ]
         rows["plloc points+lines" if lines else "plloc points"] = errs
+    if query_resize:
+        small = plloc.load_model(weights, max_keypoints=model.config.max_keypoints, resize=query_resize)
+        lmap = LocalizationMap.load(out / "fountain" / "map")
+        r, tq_small = localize_queries(small, lmap, FOUNTAIN / "images", camera, even, odd, use_lines=True)
+        rows[f"plloc p+l @{query_resize}"] = [
+            pose_errors(r[True][n].R, r[True][n].t, poses[n][:, :3], poses[n][:, 3])
+            if r[True][n].ok
+            else (np.inf, np.inf)
+            for n in odd
+        ]
     # RootSIFT reference, same protocol
     t = time.perf_counter()
     feats = {n: rootsift(FOUNTAIN / "images" / n) for n in names}
@@ -100,6 +119,8 @@ def fountain(model, out: Path, loo: bool) -> None:
         f"plloc time per query (1536x1024, extraction + matching to {len(even)} images + pose): {tq:.2f} s;"
         f" RootSIFT pipeline total {t_rs:.1f} s"
     )
+    if query_resize:
+        print(f"plloc time per query with the network at {query_resize} px: {tq_small:.2f} s")
     if loo:
         errs = []
         for n in names:
@@ -175,9 +196,10 @@ def main() -> None:
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_loc"))
     ap.add_argument("--loo", action="store_true", help="also the leave-one-out over all fountain images")
+    ap.add_argument("--query-resize", type=int, default=None, help="also fountain queries at this long side")
     args = ap.parse_args()
     model = plloc.load_model(args.weights, max_keypoints=args.max_keypoints)
-    fountain(model, args.out, args.loo)
+    fountain(model, args.out, args.loo, args.query_resize, args.weights)
     tum(model, args.out)
 
 

@@ -252,7 +252,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         from .datasets.sevenscenes import scene_dir
 
         scene_dir(args.root, args.scene)  # clear message with the download command when absent
-        model = load_model(args.weights, max_keypoints=args.max_keypoints)
+        model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
 
         table = localize_7scenes.run(
             args.root,
@@ -284,7 +284,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         for a, b in read_pairs(args.retrieval):
             retrieval.setdefault(a, []).append(b)
     lmap = LocalizationMap.load(args.map)
-    model = load_model(args.weights, max_keypoints=args.max_keypoints)
+    model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
     res = localize(
         model,
         lmap,
@@ -442,6 +442,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="with --scene: folder of depth maps registered to the colour images "
         "(seq-XX/frame-XXXXXX.depth.png, mm) to depth-correct the map points",
+    )
+    p.add_argument(
+        "--resize",
+        type=int,
+        default=None,
+        help="network input long side for the queries (with --scene: also the map); "
+        "default full resolution. 1024 on 1536 x 1024 queries: 2 s instead of 3 s per query",
     )
     p.add_argument("--weights", default=None, help="default: the embedded model")
     p.add_argument("--max-keypoints", type=int, default=2048)
