@@ -13,14 +13,14 @@ import cv2
 import numpy as np
 import pycolmap
 
+from plloc.geometry import sampson_error, sampson_mask
 from plloc.mapping.colmap import (
     create_database,
     fundamental_from_poses,
-    sampson_error,
     triangulate,
     write_two_view,
 )
-from plloc.matching import match_points, sampson_mask
+from plloc.matching import match_points
 
 
 def rootsift(path: Path, n: int = 2048) -> tuple[np.ndarray, np.ndarray]:

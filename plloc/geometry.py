@@ -18,6 +18,30 @@ def warp_points(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return (p[:, :2] / p[:, 2:3]).reshape(shape)
 
 
+def _sampson_terms(F: np.ndarray, x0: np.ndarray, x1: np.ndarray):
+    """Homogeneous points and their epipolar lines under F (x1^T F x0 = 0)."""
+    h0 = np.c_[np.asarray(x0, np.float64), np.ones(len(x0))]
+    h1 = np.c_[np.asarray(x1, np.float64), np.ones(len(x1))]
+    return h0, h1, h0 @ F.T, h1 @ F  # lines in image 1, lines in image 0
+
+
+def sampson_error(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """Sampson distance (px) of correspondences x0 <-> x1 (N x 2 each)."""
+    h0, h1, Fx0, Ftx1 = _sampson_terms(F, x0, x1)
+    num = np.einsum("ij,ij->i", h1, Fx0) ** 2
+    den = (Fx0[:, :2] ** 2).sum(1) + (Ftx1[:, :2] ** 2).sum(1)
+    return np.sqrt(num / np.maximum(den, 1e-12))
+
+
+def sampson_mask(kpts0: np.ndarray, kpts1: np.ndarray, F: np.ndarray, max_error: float) -> np.ndarray:
+    """N0 x N1: keypoint pairs whose Sampson distance under F (x1^T F x0 = 0) is at most
+    max_error px (``sampson_error`` over all pairs without forming them)."""
+    h0, h1, Fx0, Ftx1 = _sampson_terms(F, kpts0, kpts1)
+    num = (Fx0 @ h1.T) ** 2  # N0 x N1
+    den = (Fx0[:, :2] ** 2).sum(1)[:, None] + (Ftx1[:, :2] ** 2).sum(1)[None]
+    return num <= max_error**2 * np.maximum(den, 1e-12)
+
+
 def shift_homography(H: np.ndarray, offset: float) -> np.ndarray:
     """H in a frame whose pixel coordinates are shifted by +offset (e.g. 0.5: integer
     centres -> COLMAP): returns T H T^-1 with T = translate(offset)."""

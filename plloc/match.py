@@ -18,13 +18,13 @@ from tqdm import tqdm
 
 from .config import config_from_dict
 from .extract import _open_resumable
+from .geometry import sampson_mask
 from .io import list_images, list_pairs, read_features_from, write_matches
 from .matching import (
     LineMatchConfig,
     guided_line_mask,
     match_lines,
     match_points,
-    sampson_mask,
     two_view_geometry,
 )
 from .types import Features

@@ -21,7 +21,15 @@ import numpy as np
 import torch
 
 from .config import config_from_dict
-from .geometry import along, homog_lines, interval_overlap, line_distance, overlaps, seg_lengths, warp_points
+from .geometry import (
+    along,
+    homog_lines,
+    interval_overlap,
+    line_distance,
+    overlaps,
+    seg_lengths,
+    warp_points,
+)
 
 
 def _t(x, device=None) -> torch.Tensor:
@@ -63,7 +71,7 @@ def match_points(
         ratio: optional Lowe ratio on distances (keep if d1 / d2 < ratio).
         min_similarity: optional minimum cosine similarity.
         candidates: optional N0 x N1 bool mask of the pairs allowed to match (e.g.
-            ``sampson_mask`` with known poses); the nearest neighbours (and the ratio
+            ``geometry.sampson_mask`` with known poses); the nearest neighbours (and the ratio
             test's second neighbour) are searched among them only.
 
     Returns:
@@ -89,17 +97,6 @@ def match_points(
         keep &= dist[:, 0] < ratio * dist[:, 1]
     m = torch.stack([i[keep], j[keep]], 1).cpu().numpy().astype(np.int32)
     return m, score[keep].cpu().numpy().astype(np.float32)
-
-
-def sampson_mask(kpts0: np.ndarray, kpts1: np.ndarray, F: np.ndarray, max_error: float) -> np.ndarray:
-    """N0 x N1: keypoint pairs whose Sampson distance under F (x1^T F x0 = 0, pixels in
-    COLMAP's convention) is at most max_error px."""
-    h0 = np.c_[np.asarray(kpts0, np.float64), np.ones(len(kpts0))]
-    h1 = np.c_[np.asarray(kpts1, np.float64), np.ones(len(kpts1))]
-    Fx0, Ftx1 = h0 @ F.T, h1 @ F  # epipolar lines in image 1 / image 0
-    num = (Fx0 @ h1.T) ** 2  # N0 x N1
-    den = (Fx0[:, :2] ** 2).sum(1)[:, None] + (Ftx1[:, :2] ** 2).sum(1)[None]
-    return num <= max_error**2 * np.maximum(den, 1e-12)
 
 
 def match_points_batch(desc0, desc1, device: str | torch.device | None = None) -> list[np.ndarray]:

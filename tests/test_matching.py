@@ -15,7 +15,6 @@ from plloc.matching import (
     match_lines,
     match_points,
     match_points_batch,
-    sampson_mask,
     sinkhorn_log,
     two_view_geometry,
 )
@@ -92,7 +91,7 @@ def test_point_matching_restricted_to_candidates():
 
 
 def test_sampson_mask_keeps_epipolar_pairs():
-    from plloc.mapping.colmap import sampson_error
+    from plloc.geometry import sampson_error, sampson_mask
 
     rng = np.random.default_rng(2)
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])

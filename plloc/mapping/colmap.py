@@ -63,17 +63,6 @@ def fundamental_from_poses(
     return np.linalg.inv(K1).T @ tx @ R @ np.linalg.inv(K0)
 
 
-def sampson_error(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    """Sampson distance (px) of correspondences x0 <-> x1 (N x 2 each)."""
-    h0 = np.c_[x0, np.ones(len(x0))]
-    h1 = np.c_[x1, np.ones(len(x1))]
-    Fx0 = h0 @ F.T
-    Ftx1 = h1 @ F
-    num = np.einsum("ij,ij->i", h1, Fx0) ** 2
-    den = Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2 + Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-12))
-
-
 def create_database(db_path: str | Path, rec: pycolmap.Reconstruction) -> pycolmap.Database:
     """A fresh database holding the model's cameras, rigs, frames and images (same ids)."""
     db_path = Path(db_path)

@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from .. import extract, match
 from ..extractor import Extractor, load_model
+from ..geometry import sampson_error
 from ..io import read_features_from, read_matches
 from ..pairs import pose_pairs, write_pairs
 from .colmap import (
@@ -27,7 +28,6 @@ from .colmap import (
     fundamental_from_poses,
     pose_matrix,
     read_reference,
-    sampson_error,
     triangulate,
     write_two_view,
 )
