@@ -41,15 +41,17 @@ FOUNTAIN = SHARED / "multiview" / "fountain-P11"
 TUM = SHARED / "sequences" / "tum_fr2_desk"
 
 
-def plloc_map_and_localize(
-    model, image_dir, poses, camera, map_names, query_names, out, use_lines=True, query_model=None
-):
+def plloc_map(model, image_dir, poses, camera, map_names, out) -> LocalizationMap:
     ref = out / "reference"
     shutil.rmtree(out, ignore_errors=True)
     reference_model({n: poses[n] for n in map_names}, camera, ref)
     triangulate_scene(image_dir, ref, out / "map", model=model)
-    lmap = LocalizationMap.load(out / "map")
-    return localize_queries(query_model or model, lmap, image_dir, camera, map_names, query_names, use_lines)
+    return LocalizationMap.load(out / "map")
+
+
+def plloc_map_and_localize(model, image_dir, poses, camera, map_names, query_names, out, use_lines=True):
+    lmap = plloc_map(model, image_dir, poses, camera, map_names, out)
+    return localize_queries(model, lmap, image_dir, camera, map_names, query_names, use_lines)
 
 
 def localize_queries(model, lmap, image_dir, camera, map_names, query_names, use_lines=True):
@@ -68,6 +70,15 @@ def localize_queries(model, lmap, image_dir, camera, map_names, query_names, use
     return res, per_query
 
 
+def result_errors(results, poses, names) -> list[tuple[float, float]]:
+    """(translation m, rotation deg) per query; a failed query counts as infinite."""
+    out = []
+    for n in names:
+        q = results[n]
+        out.append(pose_errors(q.R, q.t, poses[n][:, :3], poses[n][:, 3]) if q.ok else (np.inf, np.inf))
+    return out
+
+
 def fountain(model, out: Path, loo: bool, query_resize: int | None = None, weights=None) -> None:
     rec = pycolmap.Reconstruction(str(FOUNTAIN / "sparse_gt"))
     cam = rec.cameras[next(iter(rec.images.values())).camera_id]
@@ -75,24 +86,16 @@ def fountain(model, out: Path, loo: bool, query_resize: int | None = None, weigh
     poses = {im.name: pose_matrix(im) for im in rec.images.values()}
     names = sorted(poses)
     even, odd = names[::2], names[1::2]
-    res, tq = plloc_map_and_localize(model, FOUNTAIN / "images", poses, camera, even, odd, out / "fountain")
-    rows = {}
-    for lines, r in res.items():
-        errs = [
-            pose_errors(r[n].R, r[n].t, poses[n][:, :3], poses[n][:, 3]) if r[n].ok else (np.inf, np.inf)
-            for n in odd
-        ]
-        rows["plloc points+lines" if lines else "plloc points"] = errs
+    lmap = plloc_map(model, FOUNTAIN / "images", poses, camera, even, out / "fountain")
+    res, tq = localize_queries(model, lmap, FOUNTAIN / "images", camera, even, odd)
+    rows = {
+        "plloc points+lines" if lines else "plloc points": result_errors(r, poses, odd)
+        for lines, r in res.items()
+    }
     if query_resize:
         small = plloc.load_model(weights, max_keypoints=model.config.max_keypoints, resize=query_resize)
-        lmap = LocalizationMap.load(out / "fountain" / "map")
         r, tq_small = localize_queries(small, lmap, FOUNTAIN / "images", camera, even, odd, use_lines=True)
-        rows[f"plloc p+l @{query_resize}"] = [
-            pose_errors(r[True][n].R, r[True][n].t, poses[n][:, :3], poses[n][:, 3])
-            if r[True][n].ok
-            else (np.inf, np.inf)
-            for n in odd
-        ]
+        rows[f"plloc p+l @{query_resize}"] = result_errors(r[True], poses, odd)
     # RootSIFT reference, same protocol
     t = time.perf_counter()
     feats = {n: rootsift(FOUNTAIN / "images" / n) for n in names}
@@ -134,8 +137,7 @@ def fountain(model, out: Path, loo: bool, query_resize: int | None = None, weigh
                 out / "loo",
                 use_lines=True,
             )
-            q = r[True][n]
-            errs.append(pose_errors(q.R, q.t, poses[n][:, :3], poses[n][:, 3]) if q.ok else (np.inf, np.inf))
+            errs += result_errors(r[True], poses, [n])
         e = np.array(errs)
         print(
             f"leave-one-out (11 maps): median {np.median(e[:, 0]) * 100:.3f} cm / "
