@@ -274,8 +274,6 @@ def _surface_distance(scene, pts: np.ndarray) -> np.ndarray:
     """Exact distance of each point to the nearest quad of a synthetic scene."""
     best = np.full(len(pts), np.inf)
     for q in scene.quads:
-        n = np.cross(q.u, q.v)
-        n /= np.linalg.norm(n)
         rel = pts - q.origin
         a = np.clip(rel @ q.u / (q.u @ q.u), 0, 1)
         b = np.clip(rel @ q.v / (q.v @ q.v), 0, 1)
@@ -286,6 +284,8 @@ def _surface_distance(scene, pts: np.ndarray) -> np.ndarray:
 
 def test_depth_corrected_map_points(tmp_path):
     """Registered depth moves triangulated points onto the true surfaces."""
+    import pycolmap
+
     import plloc
     from plloc.datasets.localize_7scenes import build_map
     from plloc.mapping.depth import read_depth_png
@@ -297,8 +297,6 @@ def test_depth_corrected_map_points(tmp_path):
     errs = {}
     for label, depth in (("triangulated", None), ("depth", root / "synth")):
         m = build_map(root, "synth", tmp_path / label, model, depth_dir=depth)
-        import pycolmap
-
         rec = pycolmap.Reconstruction(str(m / "model"))
         errs[label] = _surface_distance(make_scene(0), np.array([p.xyz for p in rec.points3D.values()]))
         assert rec.num_points3D() > 200

@@ -72,8 +72,8 @@ def correct_points_with_depth(
         remove_inconsistent: delete points whose valid samples all disagree.
     Returns counts: ``corrected``, ``removed``, ``kept`` (no valid sample).
     """
-    samples: dict[int, list[np.ndarray]] = {}
-    seen: dict[int, bool] = {}
+    samples: dict[int, list[np.ndarray]] = {}  # the agreeing back-projections of each point
+    measured: set[int] = set()  # points with at least one valid depth sample
     for im in tqdm(list(rec.images.values()), desc="depth", unit="img"):
         depth = depth_of(im.name)
         if depth is None:
@@ -99,17 +99,15 @@ def correct_points_with_depth(
         for k, pid in enumerate(ids):
             if d[k] <= 0 or z[k] <= 0:
                 continue
-            ok = abs(d[k] - z[k]) <= max_relative_error * z[k]
-            seen[pid] = seen.get(pid, False) or ok
-            if ok:
+            measured.add(pid)
+            if abs(d[k] - z[k]) <= max_relative_error * z[k]:
                 samples.setdefault(pid, []).append(world[k])
-    corrected = removed = 0
-    for pid, ok in seen.items():
-        if ok:
-            rec.points3D[pid].xyz = np.median(np.array(samples[pid]), axis=0)
-            corrected += 1
-        elif remove_inconsistent:
+    for pid, pts in samples.items():
+        rec.points3D[pid].xyz = np.median(np.array(pts), axis=0)
+    inconsistent = measured - samples.keys()
+    if remove_inconsistent:
+        for pid in inconsistent:
             rec.delete_point3D(pid)
-            removed += 1
+    corrected, removed = len(samples), len(inconsistent) if remove_inconsistent else 0
     rec.update_point_3d_errors()
     return {"corrected": corrected, "removed": removed, "kept": rec.num_points3D() - corrected}

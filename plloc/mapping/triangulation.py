@@ -204,8 +204,8 @@ def triangulate_scene(
     if depth is not None:
         stats = correct_points_with_depth(tri, depth)
         logger.info("Depth correction: %s", stats)
-    tri.write(str(tmp))  # binary (pycolmap wrote it before the correction) ...
-    tri.write_text(str(tmp))  # ... and text, the same model
+        tri.write(str(tmp))  # pycolmap wrote the binary model before the correction
+    tri.write_text(str(tmp))
     final = output / "model"
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
