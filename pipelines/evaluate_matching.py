@@ -20,7 +20,6 @@ import time
 from pathlib import Path
 
 import cv2
-import h5py
 import numpy as np
 
 import plloc
@@ -32,7 +31,6 @@ from plloc.evaluation import (
     point_errors,
     pose_auc,
 )
-from plloc.io import read_features_from, write_features
 from plloc.matching import guided_line_mask, match_lines, match_points, two_view_geometry
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -86,7 +84,6 @@ def main() -> None:
     ap.add_argument("--resize", type=int, default=800)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--sweep", action="store_true")
-    ap.add_argument("--cache", default=None, help="features.h5 to reuse between runs (same model options)")
     args = ap.parse_args()
     weights = args.weights or default_weights()
     model = plloc.load_model(weights, max_keypoints=args.max_keypoints, resize=args.resize)
@@ -97,16 +94,8 @@ def main() -> None:
 
     def feats(scene, i):
         key = f"{scene}/img{i}"
-        if key not in cache:
-            if args.cache and Path(args.cache).is_file():
-                with h5py.File(args.cache, "r") as h5:
-                    if key in h5:
-                        cache[key] = read_features_from(h5, key)
-            if key not in cache:
-                cache[key] = model.extract(read_rgb(SHARED / "homography" / scene / f"img{i}.png"))
-                if args.cache:
-                    with h5py.File(args.cache, "a") as h5:
-                        write_features(h5, key, cache[key])
+        if key not in cache:  # in memory only: a file cache keyed by name could outlive the model
+            cache[key] = model.extract(read_rgb(SHARED / "homography" / scene / f"img{i}.png"))
         return cache[key]
 
     variants = [("OT", {}, False), ("NN", {"method": "nn"}, False), ("OT+geom", {}, True)]

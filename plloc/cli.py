@@ -1,4 +1,5 @@
-"""The ``plloc`` command line. Defaults come from the library's config dataclasses."""
+"""The ``plloc`` command line. Flags, defaults and help come from the library's option
+dataclasses (``plloc.config.add_arguments``), so the CLI and the library agree."""
 
 from __future__ import annotations
 
@@ -8,25 +9,51 @@ import sys
 from pathlib import Path
 
 from . import __version__
-from .extractor import ExtractorConfig
+from .config import add_arguments, from_arguments
 
 logger = logging.getLogger("plloc")
 
 
+def _configs():
+    from .extractor import ExtractorConfig
+    from .localization import LocalizationConfig
+    from .mapping.reconstruction import ReconstructionConfig
+    from .mapping.triangulation import TriangulationConfig
+    from .match import MatchConfig
+    from .matching import LineMatchConfig
+
+    return (
+        ExtractorConfig,
+        MatchConfig,
+        LineMatchConfig,
+        TriangulationConfig,
+        ReconstructionConfig,
+        LocalizationConfig,
+    )
+
+
+def _load_model(args: argparse.Namespace):
+    from .extractor import ExtractorConfig, load_model
+    from .runtime import set_threads
+
+    set_threads(args.threads)
+    conf = from_arguments(ExtractorConfig, args)
+    return load_model(args.weights, device=args.device, **conf.to_dict())
+
+
+def _match_config(args: argparse.Namespace, exclude: tuple[str, ...] = ()):
+    from .match import MatchConfig
+    from .matching import LineMatchConfig
+
+    drop = {k: MatchConfig.__dataclass_fields__[k].default for k in exclude}
+    return from_arguments(MatchConfig, args, lines=from_arguments(LineMatchConfig, args), **drop)
+
+
 def _cmd_extract(args: argparse.Namespace) -> int:
     from . import extract
-    from .extractor import load_model
 
-    model = load_model(
-        args.weights,
-        device=args.device,
-        max_keypoints=args.max_keypoints,
-        max_lines=args.max_lines,
-        resize=args.resize,
-        precision=args.precision,
-    )
-    weights_id = "embedded" if args.weights is None else Path(args.weights).name
-    out = extract.run(model, args.image_dir, args.output, overwrite=args.overwrite, weights_id=weights_id)
+    model = _load_model(args)
+    out = extract.run(model, args.image_dir, args.output, overwrite=args.overwrite)
     print(f"Features written to {out}")
     return 0
 
@@ -38,54 +65,45 @@ def _cmd_sample(args: argparse.Namespace) -> int:
 
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), cv2.cvtColor(sample_image(seed=args.seed), cv2.COLOR_RGB2BGR))
+    if not cv2.imwrite(str(out), cv2.cvtColor(sample_image(seed=args.seed), cv2.COLOR_RGB2BGR)):
+        raise ValueError(f"Cannot write {out}: use an image extension (.png) in a writable folder.")
     print(f"Sample image written to {out}")
     return 0
 
 
 def _cmd_lines(args: argparse.Namespace) -> int:
-    import cv2
     import numpy as np
 
     from .image import read_image
     from .lines import detect_lines
+    from .types import Features
+    from .viz import draw_features, save_png
 
     image = read_image(args.image)
     lines, scores = detect_lines(image, min_length=args.min_length)
     print(f"{len(lines)} line segments")
     if args.output:
-        canvas = cv2.cvtColor(
-            image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB), cv2.COLOR_RGB2BGR
+        f = Features.empty((image.shape[1], image.shape[0]))
+        f.lines, f.line_scores = lines.astype(np.float32), scores.astype(np.float32)
+        print(
+            f"Drawing written to {save_png(args.output, draw_features(image, f, name=Path(args.image).name))}"
         )
-        canvas = (canvas // 2).astype(np.uint8) if canvas.dtype == np.uint8 else canvas
-        for seg in lines - 0.5:  # COLMAP -> OpenCV drawing coordinates
-            a, b = (tuple(int(round(v)) for v in p) for p in seg)
-            cv2.line(canvas, a, b, (0, 255, 0), 1, cv2.LINE_AA)
-        cv2.imwrite(args.output, canvas)
-        print(f"Drawing written to {args.output}")
     return 0
 
 
 def _cmd_match(args: argparse.Namespace) -> int:
     from . import match
+    from .io import FeatureFile
     from .pairs import exhaustive_pairs, read_pairs
 
     if (args.pairs is None) == (not args.exhaustive):
         raise ValueError("Give exactly one of --pairs FILE or --exhaustive.")
     if args.exhaustive:
-        import h5py
-
-        from .io import list_images
-
-        if not Path(args.features).is_file():
-            raise FileNotFoundError(f"Features file not found: {args.features}. Run `plloc extract` first.")
-        with h5py.File(args.features, "r") as h5:
-            pairs = exhaustive_pairs(list_images(h5))
+        with FeatureFile(args.features) as ff:
+            pairs = exhaustive_pairs(ff.names)
     else:
         pairs = read_pairs(args.pairs)
-    lines = {"method": args.line_method}
-    conf = match.MatchConfig.from_dict({"ratio": args.ratio, "guided": args.guided, "lines": lines})
-    out = match.run(args.features, pairs, args.output, conf, overwrite=args.overwrite)
+    out = match.run(args.features, pairs, args.output, _match_config(args), overwrite=args.overwrite)
     print(f"{len(pairs)} pairs matched into {out}")
     return 0
 
@@ -94,12 +112,10 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
     from .pairs import exhaustive_pairs, pose_pairs, write_pairs
 
     if args.model:
-        import pycolmap
+        from .mapping.colmap import pose_matrix, read_reference
 
-        if not Path(args.model).is_dir():
-            raise FileNotFoundError(f"COLMAP model folder not found: {args.model}.")
-        rec = pycolmap.Reconstruction(args.model)
-        poses = {im.name: im.cam_from_world().matrix() for im in rec.images.values()}
+        rec = read_reference(args.model)
+        poses = {im.name: pose_matrix(im) for im in rec.images.values()}
         pairs = pose_pairs(poses, args.num_neighbors, args.max_angle)
     else:
         from .extract import list_image_files
@@ -114,13 +130,13 @@ def _cmd_show(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .image import read_image
-    from .io import read_features, read_matches
+    from .io import read_features, read_matches, validate_matches
     from .viz import draw_features, draw_matches, save_png
 
     root = Path(args.image_dir)
     if len(args.names) == 1:
         name = args.names[0]
-        canvas = draw_features(read_image(root / name), read_features(args.features, name))
+        canvas = draw_features(read_image(root / name), read_features(args.features, name), name=name)
     elif len(args.names) == 2:
         if not args.matches:
             raise ValueError("Showing a pair needs --matches matches.h5.")
@@ -130,13 +146,21 @@ def _cmd_show(args: argparse.Namespace) -> int:
             from .evaluation import load_oxford_homography
 
             H = load_oxford_homography(args.homography)
+        fa, fb = read_features(args.features, a), read_features(args.features, b)
+        m = validate_matches(
+            read_matches(args.matches, a, b),
+            (len(fa.keypoints), len(fa.lines)),
+            (len(fb.keypoints), len(fb.lines)),
+            f"{args.matches} ({a}, {b})",
+        )
         canvas = draw_matches(
             read_image(root / a),
             read_image(root / b),
-            read_features(args.features, a),
-            read_features(args.features, b),
-            read_matches(args.matches, a, b),
+            fa,
+            fb,
+            m,
             H=None if H is None else np.asarray(H),
+            names=(a, b),
         )
     else:
         raise ValueError("Give one image name (features) or two (matches).")
@@ -144,9 +168,16 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_names(path) -> list[str]:
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"Image list not found: {p}.")
+    return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
 def _cmd_triangulate(args: argparse.Namespace) -> int:
-    from .extractor import load_model
-    from .mapping.triangulation import triangulate_scene
+    from .mapping.colmap import check_image_names, read_reference, subset_model
+    from .mapping.triangulation import TriangulationConfig, triangulate_scene
 
     if args.dataset:
         from .datasets import eth3d
@@ -154,24 +185,30 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
         if args.dataset != "eth3d" or not args.scene:
             raise ValueError("--dataset supports 'eth3d' with --scene NAME.")
         images, reference = eth3d.scene_paths(args.root, args.scene)
+        output = args.output or f"outputs/eth3d/{args.scene}"
     else:
         if not (args.images and args.reference):
             raise ValueError(
                 "Give --images DIR and --reference SPARSE_DIR (or --dataset eth3d --scene NAME)."
             )
-        images, reference = args.images, args.reference
-    from .mapping.colmap import check_image_names, read_reference
-
-    check_image_names(read_reference(reference), images)  # input errors before loading the model
-    model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
+        if not args.output:
+            raise ValueError("Give -o OUTPUT (the map folder to write).")
+        images, reference, output = args.images, args.reference, args.output
+    names = _read_names(args.image_list) if args.image_list else None
+    rec = read_reference(reference)
+    check_image_names(
+        rec if names is None else subset_model(rec, names, reference), images
+    )  # before the model
+    model = _load_model(args)
     res = triangulate_scene(
         images,
         reference,
-        args.output,
+        output,
         model=model,
-        num_neighbors=args.num_neighbors,
-        lines=not args.no_lines,
-        guided=args.guided,
+        config=from_arguments(TriangulationConfig, args),
+        match_config=_match_config(args, exclude=("guided",)),
+        overwrite=args.overwrite,
+        image_names=names,
     )
     _print_mapping(res)
     return 0
@@ -186,8 +223,7 @@ def _print_mapping(res) -> None:
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
-    from .extractor import load_model
-    from .mapping.reconstruction import reconstruct
+    from .mapping.reconstruction import ReconstructionConfig, reconstruct
 
     params = None
     if args.camera_params:
@@ -197,23 +233,18 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             raise ValueError(
                 f"--camera-params must be comma-separated numbers, got {args.camera_params!r}."
             ) from None
-    model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
-    res = reconstruct(
-        args.images,
-        args.output,
-        model=model,
-        mapper=args.mapper,
-        camera_mode=args.camera_mode,
-        camera_model=args.camera_model,
-        camera_params=params,
-        lines=not args.no_lines,
-    )
+    conf = from_arguments(ReconstructionConfig, args, camera_params=params)
+    model = _load_model(args)
+    res = reconstruct(args.images, args.output, model=model, config=conf, overwrite=args.overwrite)
     _print_mapping(res)
     return 0
 
 
-def _read_intrinsics(path) -> dict[str, dict]:
-    """hloc-style query list: ``name MODEL WIDTH HEIGHT params...`` per line."""
+def read_intrinsics(path) -> dict[str, dict]:
+    """hloc-style query list: ``name MODEL WIDTH HEIGHT params...`` per line, validated
+    (known COLMAP model, the right number of parameters)."""
+    from .pose import check_camera
+
     out = {}
     p = Path(path)
     if not p.is_file():
@@ -225,7 +256,7 @@ def _read_intrinsics(path) -> dict[str, dict]:
         if len(parts) < 5:
             raise ValueError(f"{p}:{k}: expected 'name MODEL WIDTH HEIGHT params...', got {line!r}.")
         try:
-            out[parts[0]] = {
+            cam = {
                 "model": parts[1],
                 "width": int(parts[2]),
                 "height": int(parts[3]),
@@ -233,67 +264,63 @@ def _read_intrinsics(path) -> dict[str, dict]:
             }
         except ValueError:
             raise ValueError(f"{p}:{k}: width, height and params must be numbers: {line!r}.") from None
+        if parts[0] in out:
+            raise ValueError(f"{p}:{k}: {parts[0]} is listed twice.")
+        out[parts[0]] = check_camera(cam, where=f"{p}:{k}")
+    if not out:
+        raise ValueError(f"{p} lists no query.")
     return out
 
 
-def _print_table(table: dict) -> None:
-    keys = ["queries", "failed", "median_cm", "median_deg", "recall_5cm_5deg", "recall_2cm_2deg"]
-    print(f"{'':<14}" + "".join(f"{k:>16}" for k in keys))
-    for label, row in table.items():
-        cells = "".join(f"{row[k]:>16.3f}" if isinstance(row[k], float) else f"{row[k]:>16}" for k in keys)
-        print(f"{label:<14}{cells}")
-
-
 def _cmd_localize(args: argparse.Namespace) -> int:
-    from .extractor import load_model
+    from .localization import LocalizationConfig, format_table
 
+    conf = from_arguments(LocalizationConfig, args)
     if args.scene:
         from .datasets import localize_7scenes
         from .datasets.sevenscenes import scene_dir
 
         scene_dir(args.root, args.scene)  # clear message with the download command when absent
-        model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
-
+        output = args.output or f"outputs/7scenes/{args.scene}"
+        model = _load_model(args)
         table = localize_7scenes.run(
             args.root,
             args.scene,
-            args.output,
+            output,
             model,
-            lines=not args.no_lines,
-            num_retrieved=args.num_retrieved,
+            lines=conf.use_lines,
             depth_dir=args.depth,
+            config=conf,
+            overwrite=args.overwrite,
         )
-        _print_table(table)
-        print(f"Poses written to {args.output}")
+        print(format_table(table))
+        print(f"Poses written to {output}")
         return 0
     if not (args.map and args.queries and args.intrinsics):
         raise ValueError("Give --scene NAME (7-Scenes), or --map DIR --queries DIR --intrinsics FILE.")
+    if not args.output:
+        raise ValueError("Give -o poses.txt (the results file to write).")
     from .localization import LocalizationMap, localize, write_results
     from .pairs import read_pairs
 
-    cams = _read_intrinsics(args.intrinsics)
+    cams = read_intrinsics(args.intrinsics)
     qdir = Path(args.queries)
-    missing = [n for n in cams if not (qdir / n).is_file()]
-    if missing:
-        raise FileNotFoundError(
-            f"{len(missing)} query image(s) of {args.intrinsics} not in {qdir}: {missing[:5]}"
-        )
+    if not qdir.is_dir():
+        raise FileNotFoundError(f"Query folder not found: {qdir}.")
     retrieval = None
     if args.retrieval:
         retrieval = {}
         for a, b in read_pairs(args.retrieval):
             retrieval.setdefault(a, []).append(b)
+        unknown = sorted(set(retrieval) - set(cams))
+        if unknown:
+            raise ValueError(
+                f"{len(unknown)} query image(s) of {args.retrieval} have no intrinsics in {args.intrinsics}: "
+                f"{unknown[:5]}. Add them to the intrinsics file."
+            )
     lmap = LocalizationMap.load(args.map)
-    model = load_model(args.weights, max_keypoints=args.max_keypoints, resize=args.resize)
-    res = localize(
-        model,
-        lmap,
-        {n: qdir / n for n in cams},
-        cams,
-        retrieval=retrieval,
-        num_retrieved=args.num_retrieved,
-        use_lines=not args.no_lines,
-    )
+    model = _load_model(args)
+    res = localize(model, lmap, {n: qdir / n for n in cams}, cams, retrieval=retrieval, config=conf)
     out = write_results(args.output, res)
     ok = sum(r.ok for r in res.values())
     print(f"{ok}/{len(res)} queries localized; poses in {out}, status in {out}.status")
@@ -302,7 +329,9 @@ def _cmd_localize(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
+    from .runtime import set_threads
 
+    set_threads(args.threads)
     run_demo(args.output, weights=args.weights)
     return 0
 
@@ -324,143 +353,163 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows every default; a flag without a default (None, False) shows none."""
+
+    def _get_help_string(self, action):
+        switches = (argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._HelpAction)
+        if isinstance(action, switches) or action.default is None or action.default is argparse.SUPPRESS:
+            return action.help
+        return super()._get_help_string(action)
+
+
+def _model_flags(p: argparse.ArgumentParser) -> None:
+    from .extractor import ExtractorConfig
+
+    p.add_argument(
+        "--weights",
+        default=None,
+        help="plloc checkpoint, official upal.tar or ALIKED .pth (default: the embedded model)",
+    )
+    p.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="CPU threads for the network and the line detector (default: all cores)",
+    )
+    add_arguments(p, ExtractorConfig, title="extraction")
+
+
+def _match_flags(p: argparse.ArgumentParser, exclude: tuple[str, ...] = ()) -> None:
+    from .match import MatchConfig
+    from .matching import LineMatchConfig
+
+    add_arguments(p, MatchConfig, exclude=exclude, title="matching")
+    add_arguments(p, LineMatchConfig, title="line matching")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    d = ExtractorConfig()
+    from .localization import LocalizationConfig
+    from .mapping.reconstruction import ReconstructionConfig
+    from .mapping.triangulation import TriangulationConfig
+
     parser = argparse.ArgumentParser(
-        prog="plloc", description="Point-line local features, mapping and localization."
+        prog="plloc",
+        description="Point-line local features, mapping and localization.",
+        formatter_class=_Formatter,
     )
     parser.add_argument("--version", action="version", version=f"plloc {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging (and COLMAP's own log)")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("extract", help="extract points and lines of every image in a folder")
+    def cmd(name, help_):
+        return sub.add_parser(name, help=help_, description=help_, formatter_class=_Formatter)
+
+    p = cmd("extract", "extract points and lines of every image in a folder (features.h5)")
     p.add_argument("image_dir", help="folder of images (searched recursively)")
-    p.add_argument("-o", "--output", required=True, help="features.h5 to write")
-    p.add_argument(
-        "--weights", default=None, help="plloc checkpoint, upal.tar or ALIKED .pth (default: embedded)"
-    )
-    p.add_argument("--max-keypoints", type=int, default=d.max_keypoints)
-    p.add_argument("--max-lines", type=int, default=d.max_lines)
-    p.add_argument(
-        "--resize", type=int, default=d.resize, help="max image side for the network (default: full size)"
-    )
-    p.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    p.add_argument("--precision", default=d.precision, choices=["auto", "fp32", "bf16"])
-    p.add_argument("--overwrite", action="store_true", help="recompute images already in the output")
+    p.add_argument("-o", "--output", required=True, help="features.h5 to write (resumed when it exists)")
+    p.add_argument("--overwrite", action="store_true", help="recompute instead of resuming")
+    _model_flags(p)
     p.set_defaults(func=_cmd_extract)
 
-    p = sub.add_parser("lines", help="detect line segments of one image (classical LSD)")
-    p.add_argument("image")
+    p = cmd("lines", "detect line segments of one image (classical LSD)")
+    p.add_argument("image", help="image file")
     p.add_argument("-o", "--output", default=None, help="PNG drawing of the segments")
-    p.add_argument("--min-length", type=float, default=0.0)
+    p.add_argument("--min-length", type=float, default=0.0, help="shortest segment kept (px)")
     p.set_defaults(func=_cmd_lines)
 
-    p = sub.add_parser("pairs", help="write a pairs file (exhaustive, or from the poses of a COLMAP model)")
+    p = cmd("pairs", "write a pairs file (exhaustive, or from the poses of a COLMAP model)")
     p.add_argument("-o", "--output", required=True, help="pairs.txt to write ('name0 name1' per line)")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--image-dir", help="exhaustive pairs of the images in this folder")
-    g.add_argument("--model", help="COLMAP model folder with known poses (covisibility by viewing direction)")
+    g.add_argument("--model", help="COLMAP model folder with known poses (nearest cameras)")
     p.add_argument("--num-neighbors", type=int, default=10, help="with --model: nearest cameras per image")
     p.add_argument(
         "--max-angle", type=float, default=60.0, help="with --model: max viewing-angle difference (deg)"
     )
     p.set_defaults(func=_cmd_pairs)
 
-    p = sub.add_parser("match", help="match points and lines of image pairs (features.h5 -> matches.h5)")
+    p = cmd("match", "match points and lines of image pairs (features.h5 -> matches.h5)")
     p.add_argument("features", help="features.h5 from `plloc extract`")
     p.add_argument("--pairs", default=None, help="pairs file, 'name0 name1' per line")
     p.add_argument("--exhaustive", action="store_true", help="match every pair of images in features.h5")
-    p.add_argument("-o", "--output", required=True, help="matches.h5 to write")
-    p.add_argument("--ratio", type=float, default=None, help="point ratio test (default: plain mutual NN)")
-    p.add_argument("--line-method", default="sinkhorn", choices=["sinkhorn", "nn"])
-    p.add_argument(
-        "--guided", action="store_true", help="restrict line matches to the point matches' geometry"
-    )
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("-o", "--output", required=True, help="matches.h5 to write (resumed when it exists)")
+    p.add_argument("--overwrite", action="store_true", help="recompute instead of resuming")
+    _match_flags(p)
     p.set_defaults(func=_cmd_match)
 
-    p = sub.add_parser("show", help="draw one image's features or a pair's matches to PNG")
+    p = cmd("show", "draw one image's features or a pair's matches to PNG")
     p.add_argument("names", nargs="+", help="image name(s) as stored in features.h5")
     p.add_argument("--image-dir", required=True, help="folder the names are relative to")
-    p.add_argument("--features", required=True)
-    p.add_argument("--matches", default=None)
+    p.add_argument("--features", required=True, help="features.h5")
+    p.add_argument("--matches", default=None, help="matches.h5 (for a pair)")
     p.add_argument(
         "--homography", default=None, help="GT homography file (Oxford, integer-centre) to colour matches"
     )
     p.add_argument("-o", "--output", required=True, help="PNG to write")
     p.set_defaults(func=_cmd_show)
 
-    p = sub.add_parser("triangulate", help="triangulate points and lift 3D lines with known poses (COLMAP)")
+    p = cmd("triangulate", "triangulate points and lift 3D lines with known poses (COLMAP)")
     p.add_argument("--images", default=None, help="image folder (names as in the reference model)")
     p.add_argument("--reference", default=None, help="COLMAP model (text or binary) with the known poses")
-    p.add_argument("--dataset", default=None, help="eth3d: read --scene from --root instead")
-    p.add_argument("--scene", default=None)
-    p.add_argument("--root", default="datasets/eth3d")
-    p.add_argument("-o", "--output", required=True, help="output folder (caches, model/, lines.obj, ...)")
-    p.add_argument("--weights", default=None, help="default: the embedded model")
-    p.add_argument("--max-keypoints", type=int, default=2048)
-    p.add_argument("--resize", type=int, default=None)
-    p.add_argument("--num-neighbors", type=int, default=10)
-    p.add_argument("--no-lines", action="store_true", help="points only")
+    p.add_argument("--image-list", default=None, help="map only the reference images named in this file")
+    p.add_argument("--dataset", default=None, choices=["eth3d"], help="read --scene from --root instead")
+    p.add_argument("--scene", default=None, help="with --dataset: the scene name")
+    p.add_argument("--root", default="datasets/eth3d", help="with --dataset: the dataset folder")
     p.add_argument(
-        "--guided",
-        action="store_true",
-        help="pose-guided point matching (within 4 px Sampson distance): more points, less accurate",
+        "-o", "--output", default=None, help="map folder (default with --dataset: outputs/eth3d/SCENE)"
     )
+    p.add_argument("--overwrite", action="store_true", help="recompute the cached features and matches")
+    add_arguments(p, TriangulationConfig, title="mapping")
+    _model_flags(p)
+    _match_flags(p, exclude=("guided",))  # --guided is the pose-guided point matching here
     p.set_defaults(func=_cmd_triangulate)
 
-    p = sub.add_parser("reconstruct", help="structure-from-motion with unknown poses (COLMAP) + 3D lines")
+    p = cmd("reconstruct", "structure-from-motion with unknown poses (COLMAP) + 3D lines")
     p.add_argument("--images", required=True, help="image folder (searched recursively)")
     p.add_argument("-o", "--output", required=True, help="output folder (caches, model/, lines.obj, ...)")
-    p.add_argument("--weights", default=None, help="default: the embedded model")
-    p.add_argument("--max-keypoints", type=int, default=2048)
-    p.add_argument("--resize", type=int, default=None)
-    p.add_argument("--mapper", default="incremental", choices=["incremental", "global"])
-    p.add_argument(
-        "--camera-mode", default="per_folder", choices=["auto", "single", "per_folder", "per_image"]
-    )
-    p.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model")
     p.add_argument(
         "--camera-params", default=None, help="known intrinsics, e.g. 525,525,320,240 (kept fixed)"
     )
-    p.add_argument("--no-lines", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="recompute the cached features and matches")
+    add_arguments(p, ReconstructionConfig, title="SfM")
+    _model_flags(p)
     p.set_defaults(func=_cmd_reconstruct)
 
-    p = sub.add_parser("localize", help="point+line visual localization (7-Scenes or your own queries)")
+    p = cmd("localize", "point+line visual localization (7-Scenes or your own queries)")
     p.add_argument(
         "--scene", default=None, help="7-Scenes scene (e.g. stairs): map from TrainSplit, query TestSplit"
     )
-    p.add_argument("--root", default="datasets/7scenes")
-    p.add_argument("--map", default=None, help="map folder written by `plloc triangulate`")
-    p.add_argument("--queries", default=None, help="query image folder (with --map)")
-    p.add_argument("--intrinsics", default=None, help="'name MODEL W H params...' per query (with --map)")
-    p.add_argument("--retrieval", default=None, help="pairs file 'query db_image' (default: plloc VLAD)")
-    p.add_argument("--num-retrieved", type=int, default=10)
-    p.add_argument("--no-lines", action="store_true", help="points only")
+    p.add_argument("--root", default="datasets/7scenes", help="with --scene: the 7-Scenes folder")
     p.add_argument(
         "--depth",
         default=None,
-        help="with --scene: folder of depth maps registered to the colour images "
+        help="with --scene: depth maps registered to the colour images "
         "(seq-XX/frame-XXXXXX.depth.png, mm) to depth-correct the map points",
     )
+    p.add_argument("--map", default=None, help="map folder written by `plloc triangulate`")
+    p.add_argument("--queries", default=None, help="query image folder (with --map)")
+    p.add_argument("--intrinsics", default=None, help="'name MODEL W H params...' per query (with --map)")
+    p.add_argument("--retrieval", default=None, help="pairs file 'query db_image' (default: plloc's VLAD)")
     p.add_argument(
-        "--resize",
-        type=int,
+        "-o",
+        "--output",
         default=None,
-        help="network input long side for the queries (with --scene: also the map); "
-        "default full resolution. 1024 on 1536 x 1024 queries: 2 s instead of 3 s per query",
+        help="poses.txt (--map), or the output folder (--scene: outputs/7scenes/SCENE)",
     )
-    p.add_argument("--weights", default=None, help="default: the embedded model")
-    p.add_argument("--max-keypoints", type=int, default=2048)
-    p.add_argument("-o", "--output", required=True, help="output folder (--scene) or poses.txt (--map)")
+    p.add_argument("--overwrite", action="store_true", help="with --scene: recompute the cached map features")
+    add_arguments(p, LocalizationConfig, title="localization")
+    _model_flags(p)
     p.set_defaults(func=_cmd_localize)
 
-    p = sub.add_parser("demo", help="synthetic scene -> point+line map -> localization table (no download)")
-    p.add_argument("-o", "--output", default="plloc_demo")
+    p = cmd("demo", "synthetic scene -> point+line map -> localization table (no download)")
+    p.add_argument("-o", "--output", default="plloc_demo", help="output folder")
     p.add_argument("--weights", default=None, help="default: the embedded model")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     p.set_defaults(func=_cmd_demo)
 
-    p = sub.add_parser("train", help="distil the UPAL network (resumes from <out>/last.pt)")
+    p = cmd("train", "distil the UPAL network (resumes from <out>/last.pt)")
     p.add_argument("config", help="JSON training config (see pipelines/train/cpu.json)")
     p.add_argument("--steps", type=int, default=None, help="override the config's total steps")
     p.add_argument("--out", default=None, help="override the config's output folder")
@@ -468,14 +517,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-minutes", type=float, default=None, help="stop (and checkpoint) after this long")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("export", help="write a training checkpoint as shippable fp16 weights")
-    p.add_argument("checkpoint")
-    p.add_argument("-o", "--output", required=True)
+    p = cmd("export", "write a training checkpoint as shippable fp16 weights")
+    p.add_argument("checkpoint", help="last.pt (or step_*.pt) of a training run")
+    p.add_argument("-o", "--output", required=True, help="weights file to write (+ SHA256SUMS beside it)")
     p.set_defaults(func=_cmd_export)
 
-    p = sub.add_parser("sample", help="write a generated sample image (no download)")
-    p.add_argument("-o", "--output", default="plloc_sample.png")
-    p.add_argument("--seed", type=int, default=0)
+    p = cmd("sample", "write a generated sample image (no download)")
+    p.add_argument("-o", "--output", default="plloc_sample.png", help="image file to write")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the drawing")
     p.set_defaults(func=_cmd_sample)
     return parser
 
@@ -490,6 +539,10 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError, KeyError, RuntimeError, ConnectionError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"plloc {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except OSError as e:  # permissions, full disk, ... : one line, not a traceback
+        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
+        print(f"plloc {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("Interrupted; rerun the same command to resume.", file=sys.stderr)

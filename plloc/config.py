@@ -1,8 +1,27 @@
-"""One way to build the option dataclasses from user dicts (CLI, JSON, keyword options)."""
+"""Option dataclasses: one source of truth for the library's and the CLI's defaults.
+
+Every stage's options are a frozen dataclass whose fields are declared with ``option``
+(default, help text, optional choices) and validated in ``__post_init__``.
+``config_from_dict`` builds one from a user dict with an error listing the valid names;
+``add_arguments`` / ``from_arguments`` expose the same fields, defaults and help as
+command-line flags, so the CLI never types a default twice.
+"""
 
 from __future__ import annotations
 
-from dataclasses import fields
+import argparse
+import types
+import typing
+from dataclasses import MISSING, field, fields
+
+
+def option(default, help: str, choices=None, flag: str | None = None, cli: bool = True):
+    """A dataclass field with its CLI help (``choices``: allowed values; ``flag``: the
+    CLI name when it is not ``--field-name``; ``cli=False``: library only)."""
+    meta = {"help": help, "choices": choices, "flag": flag, "cli": cli}
+    if isinstance(default, (list, dict, set)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 def config_from_dict(cls, options: dict, what: str):
@@ -12,3 +31,57 @@ def config_from_dict(cls, options: dict, what: str):
     if unknown:
         raise ValueError(f"Unknown {what} option(s) {unknown}; valid options: {sorted(valid)}.")
     return cls(**options)
+
+
+def check_choice(value, choices, name: str) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.")
+
+
+def check_range(value, name: str, low=None, high=None, allow_none: bool = False) -> None:
+    if value is None and allow_none:
+        return
+    if value is None or (low is not None and value < low) or (high is not None and value > high):
+        bounds = " and ".join(
+            s for s in (f">= {low}" if low is not None else "", f"<= {high}" if high is not None else "") if s
+        )
+        raise ValueError(f"{name} must be {bounds}{' (or None)' if allow_none else ''}, got {value!r}.")
+
+
+def _base_type(tp):
+    """int for ``int | None`` etc.; None when the type is not a scalar flag type."""
+    if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return args[0] if len(args) == 1 and args[0] in (int, float, str, bool) else None
+    return tp if tp in (int, float, str, bool) else None
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[str, ...] = (), title: str = ""):
+    """Add a flag per CLI field of ``cls`` (default and help from the dataclass)."""
+    hints = typing.get_type_hints(cls)
+    group = parser.add_argument_group(title) if title else parser
+    for f in fields(cls):
+        meta = f.metadata
+        if not meta.get("cli", False) or f.name in exclude:
+            continue
+        default = f.default if f.default is not MISSING else f.default_factory()  # type: ignore[misc]
+        base = _base_type(hints[f.name])
+        if base is None:
+            continue
+        flag = meta.get("flag") or "--" + f.name.replace("_", "-")
+        if base is bool:
+            if default:
+                group.add_argument("--no-" + flag[2:], dest=f.name, action="store_false", help=meta["help"])
+            else:
+                group.add_argument(flag, dest=f.name, action="store_true", help=meta["help"])
+            continue
+        group.add_argument(
+            flag, dest=f.name, type=base, default=default, choices=meta.get("choices"), help=meta["help"]
+        )
+
+
+def from_arguments(cls, args: argparse.Namespace, **overrides):
+    """Build ``cls`` from parsed flags (fields without a flag keep their defaults)."""
+    values = {f.name: getattr(args, f.name) for f in fields(cls) if hasattr(args, f.name)}
+    values.update(overrides)
+    return cls(**values)

@@ -1,24 +1,23 @@
-"""Extraction stage: a folder of images -> features.h5 (resumable, atomic).
+"""Extraction stage: a folder of images -> features.h5 (resumable, atomic, content-identified).
 
 The output is built in ``<output>.partial`` and renamed onto ``output`` only when every
-image is done, so a killed run never leaves a corrupt ``output``; a rerun reopens the
-partial file (or the finished output) and skips images already extracted with the same
-configuration.
+image is done (``plloc.io.stage_file``), so a killed run never leaves a corrupt
+``output``; a rerun resumes. The file records the extractor's options and the sha256 of
+its weights: reusing it with other weights or options is refused unless ``overwrite``.
+Each image's features record the sha256 of the image file they came from: an image
+whose content changed is extracted again.
 """
 
 from __future__ import annotations
 
 import logging
-import os
-import shutil
 from pathlib import Path
 
-import h5py
 from tqdm import tqdm
 
 from .extractor import Extractor
 from .image import IMAGE_EXTENSIONS, read_image
-from .io import list_images, read_config, write_features, write_header
+from .io import feature_entries, file_sha256, stage_file, write_features
 
 logger = logging.getLogger(__name__)
 
@@ -38,38 +37,9 @@ def list_image_files(image_dir: str | Path) -> list[str]:
     return names
 
 
-def _try_open(partial: Path) -> h5py.File | None:
-    try:
-        return h5py.File(partial, "a")
-    except OSError:
-        logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
-        partial.unlink()
-        return None
-
-
-def _open_resumable(output: Path, partial: Path, config: dict, overwrite: bool) -> h5py.File:
-    """Open the file to append to: the partial file of a killed run, else a copy of the
-    finished output, else a new file."""
-    if overwrite:
-        partial.unlink(missing_ok=True)
-    h5 = _try_open(partial) if partial.exists() else None
-    if h5 is None and output.exists() and not overwrite:
-        shutil.copyfile(output, partial)
-        h5 = _try_open(partial)
-    if h5 is not None:
-        stored = read_config(h5)
-        if stored is not None and stored != config:
-            h5.close()
-            partial.unlink()
-            raise ValueError(
-                f"{output} was written with a different configuration; pass --overwrite "
-                f"(overwrite=True) to recompute it, or choose another output.\n"
-                f"stored: {stored}\ncurrent: {config}"
-            )
-        return h5
-    h5 = h5py.File(partial, "w")
-    write_header(h5, config)
-    return h5
+def features_identity(extractor: Extractor) -> dict:
+    """What every features file of this extractor is a function of."""
+    return {"stage": "features", **extractor.describe()}
 
 
 def run(
@@ -78,7 +48,6 @@ def run(
     output: str | Path,
     names: list[str] | None = None,
     overwrite: bool = False,
-    weights_id: str = "default",
 ) -> Path:
     """Extract features of every image under ``image_dir`` into ``output``.
 
@@ -88,35 +57,44 @@ def run(
         output: the features.h5 path (layout in ``plloc.io``).
         names: relative image paths to extract (default: all images found).
         overwrite: recompute everything instead of resuming.
-        weights_id: identifies the weights in the stored config (reuse is refused when
-            the config differs).
 
     Returns:
-        ``output``.
+        ``output``. Images that cannot be read are skipped with a warning (and retried
+        by the next run).
     """
     image_dir, output = Path(image_dir), Path(output)
     names = list_image_files(image_dir) if names is None else names
-    output.parent.mkdir(parents=True, exist_ok=True)
-    partial = output.with_name(output.name + ".partial")
-    config = {**extractor.describe(), "weights": weights_id}
-    h5 = _open_resumable(output, partial, config, overwrite)
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} image(s) not found in {image_dir}: {missing[:5]}")
     failed = []
-    try:
-        done = set(list_images(h5))
-        todo = [n for n in names if n not in done]
-        logger.info("Extracting %d images (%d already done) into %s", len(todo), len(done), output)
+    with stage_file(
+        output, features_identity(extractor), "features", overwrite, weights_file=extractor.weights_file
+    ) as h5:
+        stored = feature_entries(h5)
+        sha = {n: file_sha256(image_dir / n) for n in names}
+        changed = [n for n in names if n in stored and stored[n]["image_sha256"] != sha[n]]
+        if changed:
+            logger.warning(
+                "%d image(s) changed since they were extracted; extracting them again: %s",
+                len(changed),
+                changed[:5],
+            )
+        todo = [n for n in names if n not in stored or n in changed]
+        logger.info(
+            "Extracting %d images (%d already done) into %s", len(todo), len(names) - len(todo), output
+        )
         for name in tqdm(todo, desc="extract", unit="img", disable=not todo):
             try:
                 image = read_image(image_dir / name)
             except (FileNotFoundError, ValueError) as e:
                 logger.warning("Skipping %s: %s", name, e)
                 failed.append(name)
+                if name in h5:  # stale features of an image that no longer reads
+                    del h5[name]
                 continue
-            write_features(h5, name, extractor.extract(image))
+            write_features(h5, name, extractor.extract(image), image_sha256=sha[name])
             h5.flush()
-    finally:
-        h5.close()
-    os.replace(partial, output)
     if failed:
         logger.warning("%d image(s) could not be read: %s", len(failed), failed[:5])
     return output

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import config_from_dict
+from .config import check_choice, check_range, config_from_dict, option
 from .image import resize_max_side, rgb_to_grey, to_float_rgb, to_grey_uint8
 from .lines.detect import LineConfig, detect_lines
 from .models.upal import UPAL, dkd
-from .models.weights import load_network
+from .models.weights import load_network, state_dict_digest
 from .types import Features
 
 logger = logging.getLogger(__name__)
@@ -36,27 +36,33 @@ MIN_SIDE = 8
 
 @dataclass(frozen=True)
 class ExtractorConfig:
-    """Extraction options (the CLI exposes the same defaults)."""
+    """Extraction options (the CLI's flags and defaults are built from these fields)."""
 
-    max_keypoints: int = 2048
-    max_lines: int = 3000
-    resize: int | None = None  # max image side for the network; None: full resolution
-    max_side: int = 4096  # larger images are resized with a warning when resize is None
-    nms_radius: int | None = None  # None: 3 for UPAL, 2 for ALIKED checkpoints
-    detection_threshold: float = 0.0
-    min_line_length: float = 15.0  # pixels, original image
-    precision: str = "auto"  # "auto" | "fp32" | "bf16"
+    max_keypoints: int = option(2048, "keypoints kept per image (highest scores)")
+    max_lines: int = option(3000, "line segments kept per image (longest)")
+    resize: int | None = option(
+        None, "long side (px) the network sees; outputs stay in original pixels (default: full size)"
+    )
+    max_side: int = option(4096, "larger images are resized to this long side, with a warning")
+    nms_radius: int | None = option(None, "keypoint NMS radius (default: 3 for UPAL, 2 for ALIKED)")
+    detection_threshold: float = option(0.0, "minimum keypoint score")
+    min_line_length: float = option(15.0, "shortest line segment kept (px, original image)")
+    precision: str = option(
+        "auto", "auto: bf16 autocast where the CPU/GPU supports it", choices=("auto", "fp32", "bf16")
+    )
+
+    def __post_init__(self):
+        check_choice(self.precision, ("auto", "fp32", "bf16"), "precision")
+        check_range(self.max_keypoints, "max_keypoints", 0)
+        check_range(self.max_lines, "max_lines", 0)
+        check_range(self.resize, "resize", MIN_SIDE, allow_none=True)
+        check_range(self.max_side, "max_side", MIN_SIDE)
+        check_range(self.nms_radius, "nms_radius", 1, 16, allow_none=True)
+        check_range(self.min_line_length, "min_line_length", 0.0)
 
     @classmethod
     def from_dict(cls, options: dict) -> ExtractorConfig:
-        conf = config_from_dict(cls, options, "extractor")
-        if conf.precision not in ("auto", "fp32", "bf16"):
-            raise ValueError(f"precision must be 'auto', 'fp32' or 'bf16', got {conf.precision!r}.")
-        if conf.max_keypoints < 0 or conf.max_lines < 0:
-            raise ValueError("max_keypoints and max_lines must be >= 0.")
-        if conf.resize is not None and conf.resize < MIN_SIDE:
-            raise ValueError(f"resize must be >= {MIN_SIDE} pixels or None, got {conf.resize}.")
-        return conf
+        return config_from_dict(cls, options, "extractor")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -90,9 +96,14 @@ class Extractor:
         device: str | torch.device = "auto",
         kind: str = "plloc",
         line_options: dict | None = None,
+        weights_sha256: str | None = None,
+        weights_file: str = "",
     ):
         self.device = resolve_device(device)
         self.kind = kind
+        # what the features are a function of: the weights' content, not their file name
+        self.weights_sha256 = weights_sha256 or state_dict_digest(net)
+        self.weights_file = weights_file
         self.config = config or ExtractorConfig()
         self.line_config = LineConfig.from_dict(line_options or {})
         self.net = net.to(self.device).eval()
@@ -207,6 +218,7 @@ class Extractor:
             "extractor": self.config.to_dict(),
             "lines": self.line_config.to_dict(),
             "distance_field": self.has_distance_field,
+            "weights_sha256": self.weights_sha256,
         }
 
 
@@ -226,5 +238,14 @@ def load_model(
     """
     line_options = options.pop("line_options", None)
     config = ExtractorConfig.from_dict(options)
-    net, kind, _ = load_network(weights)
-    return Extractor(net, config, device=device, kind=kind, line_options=line_options)
+    net, kind, _, sha = load_network(weights, with_sha256=True)
+    name = "embedded" if weights is None else Path(weights).name
+    return Extractor(
+        net,
+        config,
+        device=device,
+        kind=kind,
+        line_options=line_options,
+        weights_sha256=sha,
+        weights_file=name,
+    )

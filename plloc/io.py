@@ -1,53 +1,296 @@
-"""Feature files (HDF5). This module is the only one that touches h5py.
+"""Stage files (HDF5): layouts, identity, validation, resume and atomic commit.
 
-features.h5 layout (schema 1):
-* root attributes: ``schema_version`` (int), ``plloc_version`` (str), ``config`` (JSON);
+This module is the only one that touches h5py. Every output a stage builds (features.h5,
+matches.h5, lines.h5, the training pseudo-GT cache) goes through ``stage_file``: it is
+built in ``<output>.partial`` and renamed onto ``output`` only when the stage finishes,
+so a killed run never leaves a corrupt output and a rerun resumes from the partial file.
+
+**Identity.** A stage file records, in its root attribute ``identity`` (JSON), everything
+its content is a function of: the stage's options, the sha256 of the weights, the
+identity of its input files. A file is reused or extended only when that record equals
+the current one; otherwise the stage refuses with a message naming the flag that
+recomputes it. Entries carry their own content digests: each image group of
+features.h5 has ``digest`` (of its arrays) and ``image_sha256`` (of the image file it was
+extracted from); each pair of matches.h5 records the digests of the two feature groups it
+was matched from (``features0``, ``features1``) and of the geometry that guided it.
+
+features.h5 layout (schema 2):
+* root attributes: ``schema_version`` (2), ``plloc_version``, ``identity`` (JSON:
+  extractor and line options, checkpoint kind, weights sha256), ``weights_file``;
 * one group per image, named by its path relative to the image folder (``/`` nests
   groups), with datasets ``keypoints`` (N x 2 float32), ``keypoint_scores`` (N),
-  ``descriptors`` (N x 128 float32, L2-normalised), ``lines`` (L x 2 x 2 float32),
-  ``line_scores`` (L), ``line_descriptors`` (L x 2 x 128) and attribute ``image_size``
-  (w, h). A group is complete once its ``complete`` attribute is set.
+  ``descriptors`` (N x D float32, L2-normalised), ``lines`` (L x 2 x 2 float32),
+  ``line_scores`` (L), ``line_descriptors`` (L x 2 x D) and attributes ``image_size``
+  (w, h), ``digest``, ``image_sha256``, ``complete`` (set last).
+
+matches.h5 layout (schema 2):
+* root attributes as features.h5 (``identity``: matcher options and the identity digest
+  of the features file);
+* one group per pair at ``<name0>/<name1>``, each name escaped with ``escape_name``
+  (``%`` -> ``%25``, ``/`` -> ``%2F``: injective, so ``a/b.png`` and ``a|b.png`` stay
+  apart), datasets ``point_matches`` (K x 2 int32), ``point_scores`` (K float32),
+  ``line_matches`` (M x 2 int32), ``line_scores`` (M), ``line_flips`` (M bool), attributes
+  ``features0``, ``features1``, ``geometry`` and ``complete``.
+
 Coordinates: original-image pixels, COLMAP convention (top-left pixel centre (0.5, 0.5)).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import h5py
 import numpy as np
 
 from . import __version__
-from .types import FEATURE_FIELDS, Features
+from .types import FEATURE_FIELDS, MATCH_FIELDS, Features, Matches
 
-SCHEMA_VERSION = 1
+logger = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 2
 
 
-def write_features(h5: h5py.File, name: str, feats: Features) -> None:
-    """Write (or replace) one image's features into an open file."""
+# ---- identity ----------------------------------------------------------------------------
+
+
+def digest(obj) -> str:
+    """sha256 of an object's canonical JSON (sorted keys)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def array_digest(*arrays: np.ndarray) -> str:
+    """sha256 over the dtype, shape and bytes of arrays."""
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class StageMismatch(ValueError):
+    """A stored stage file was produced from other inputs or options than the current ones."""
+
+
+# ---- opening, resuming, committing ------------------------------------------------------
+
+
+def open_h5(path: str | Path, mode: str = "r") -> h5py.File:
+    """Open an HDF5 file; unreadable or truncated files raise ValueError naming them."""
+    path = Path(path)
+    if mode == "r" and not path.is_file():
+        raise FileNotFoundError(f"File not found: {path}.")
+    try:
+        return h5py.File(path, mode)
+    except OSError as e:
+        raise ValueError(
+            f"Cannot read {path}: it is truncated or not an HDF5 file ({str(e).split(',')[0]}). "
+            "Delete it or rerun the stage that wrote it with --overwrite."
+        ) from None
+
+
+def read_identity(h5: h5py.File) -> dict | None:
+    raw = h5.attrs.get("identity")
+    return None if raw is None else json.loads(raw)
+
+
+def _describe_difference(stored: dict | None, current: dict) -> str:
+    if stored is None:
+        return "it records no identity (written by another tool or an older plloc)"
+    keys = sorted(k for k in set(stored) | set(current) if stored.get(k) != current.get(k))
+    return "differs in " + ", ".join(keys[:6]) if keys else "differs"
+
+
+def check_header(h5: h5py.File, identity: dict, what: str, flag: str = "--overwrite") -> None:
+    """Refuse (StageMismatch) a stage file whose schema or identity is not the current one."""
+    version = h5.attrs.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise StageMismatch(
+            f"{h5.filename} has {what} of schema {version}, this plloc writes schema {SCHEMA_VERSION}; "
+            f"pass {flag} to recompute it, or choose another output."
+        )
+    stored = read_identity(h5)
+    if stored != identity:
+        raise StageMismatch(
+            f"{h5.filename} holds {what} computed with other inputs or options "
+            f"({_describe_difference(stored, identity)}); pass {flag} to recompute it, "
+            "or choose another output."
+        )
+
+
+def write_header(h5: h5py.File, identity: dict, **extra) -> None:
+    h5.attrs["schema_version"] = SCHEMA_VERSION
+    h5.attrs["plloc_version"] = __version__
+    h5.attrs["identity"] = json.dumps(identity, sort_keys=True)
+    for k, v in extra.items():
+        h5.attrs[k] = v
+
+
+def partial_path(output: Path) -> Path:
+    return output.with_name(output.name + ".partial")
+
+
+@contextmanager
+def stage_file(
+    output: str | Path, identity: dict, what: str, overwrite: bool = False, flag: str = "--overwrite", **extra
+) -> Iterator[h5py.File]:
+    """Open a stage output for building or resuming; commit it atomically on success.
+
+    Resumes from ``<output>.partial`` (a killed run) or from the finished ``output``
+    (moved to the partial name, not copied); either is refused when its identity is not
+    ``identity`` (unless ``overwrite``, which starts afresh). When the block exits
+    normally, the partial file is renamed onto ``output``; when it raises, the partial
+    file stays for the next run to resume.
+    """
+    output = Path(output)
+    partial = partial_path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    if overwrite:
+        partial.unlink(missing_ok=True)
+    h5 = None
+    if partial.exists():
+        try:
+            h5 = h5py.File(partial, "a")
+        except OSError:
+            logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
+            partial.unlink()
+    if h5 is None and output.exists() and not overwrite:
+        with open_h5(output) as old:
+            check_header(old, identity, what, flag)
+        os.replace(output, partial)
+        h5 = h5py.File(partial, "a")
+    if h5 is not None:
+        try:
+            check_header(h5, identity, what, flag)
+        except StageMismatch:
+            h5.close()
+            raise
+    else:
+        h5 = h5py.File(partial, "w")
+        write_header(h5, identity, **extra)
+    try:
+        yield h5
+    finally:
+        h5.close()
+    os.replace(partial, output)
+
+
+# ---- features.h5 ---------------------------------------------------------------------------
+
+
+def features_digest(feats: Features) -> str:
+    return array_digest(*(getattr(feats, k) for k in FEATURE_FIELDS), np.asarray(feats.image_size))
+
+
+def write_features(h5: h5py.File, name: str, feats: Features, image_sha256: str = "") -> str:
+    """Write (or replace) one image's features into an open file; returns its digest."""
     if name in h5:
         del h5[name]
     grp = h5.create_group(name)
     for key in FEATURE_FIELDS:
         grp.create_dataset(key, data=np.ascontiguousarray(getattr(feats, key)))
+    d = features_digest(feats)
     grp.attrs["image_size"] = np.asarray(feats.image_size, np.int64)
+    grp.attrs["digest"] = d
+    grp.attrs["image_sha256"] = image_sha256
     grp.attrs["complete"] = True
+    return d
 
 
-def _group(h5: h5py.File, name: str, path) -> h5py.Group:
-    if name not in h5 or not isinstance(h5[name], h5py.Group) or "keypoints" not in h5[name]:
+def _is_features_group(obj) -> bool:
+    return (
+        isinstance(obj, h5py.Group)
+        and bool(obj.attrs.get("complete", False))
+        and all(k in obj and isinstance(obj[k], h5py.Dataset) for k in FEATURE_FIELDS)
+        and "digest" in obj.attrs
+    )
+
+
+def feature_entries(h5: h5py.File) -> dict[str, dict]:
+    """Complete image groups: name -> {"digest", "image_sha256"}. A group that lacks a
+    dataset or its completion mark is not listed (a rerun recomputes it)."""
+    out: dict[str, dict] = {}
+
+    def visit(name, obj):
+        if _is_features_group(obj):
+            out[name] = {
+                "digest": str(obj.attrs["digest"]),
+                "image_sha256": str(obj.attrs.get("image_sha256", "")),
+            }
+
+    h5.visititems(visit)
+    return dict(sorted(out.items()))
+
+
+def list_images(h5: h5py.File) -> list[str]:
+    """Names of the complete image groups in an open features file."""
+    return list(feature_entries(h5))
+
+
+def _group(h5: h5py.File, name: str) -> h5py.Group:
+    obj = h5.get(name)
+    if obj is None or not isinstance(obj, h5py.Group) or "keypoints" not in obj:
         names = list_images(h5)
         hint = f" It holds {len(names)} images, e.g. {names[:3]}." if names else " It holds no image."
-        raise KeyError(f"No features for image '{name}' in {path}.{hint}")
-    return h5[name]
+        raise KeyError(f"No features for image '{name}' in {h5.filename}.{hint}")
+    if not _is_features_group(obj):
+        raise ValueError(
+            f"{h5.filename}: the features of '{name}' are incomplete (a killed or older run); "
+            "rerun `plloc extract` on the same output to repair it."
+        )
+    return obj
+
+
+def validate_features(feats: Features, where: str) -> Features:
+    """Shapes agree and coordinates are finite; ValueError naming ``where`` otherwise."""
+    n, lcount = len(feats.keypoints), len(feats.lines)
+    problems = []
+    if feats.keypoints.ndim != 2 or feats.keypoints.shape[1:] != (2,):
+        problems.append(f"keypoints of shape {feats.keypoints.shape} (want N x 2)")
+    if feats.keypoint_scores.shape != (n,):
+        problems.append(f"{feats.keypoint_scores.shape} scores for {n} keypoints")
+    if feats.descriptors.ndim != 2 or len(feats.descriptors) != n:
+        problems.append(f"descriptors of shape {feats.descriptors.shape} for {n} keypoints")
+    if feats.lines.ndim != 3 or feats.lines.shape[1:] != (2, 2):
+        problems.append(f"lines of shape {feats.lines.shape} (want L x 2 x 2)")
+    if feats.line_scores.shape != (lcount,):
+        problems.append(f"{feats.line_scores.shape} line scores for {lcount} lines")
+    ld = feats.line_descriptors
+    if ld.ndim != 3 or ld.shape[:2] != (lcount, 2) or ld.shape[2] != feats.descriptors.shape[-1]:
+        problems.append(f"line descriptors of shape {ld.shape} for {lcount} lines")
+    if not problems:
+        if not np.isfinite(feats.keypoints).all():
+            problems.append(f"{int((~np.isfinite(feats.keypoints)).any(1).sum())} keypoints with NaN/inf")
+        if not np.isfinite(feats.lines).all():
+            problems.append("lines with NaN/inf endpoints")
+        if not np.isfinite(feats.descriptors).all() or not np.isfinite(ld).all():
+            problems.append("descriptors with NaN/inf")
+    if problems:
+        raise ValueError(f"{where}: invalid features ({'; '.join(problems)}). Re-extract them.")
+    return feats
 
 
 def read_features_from(h5: h5py.File, name: str) -> Features:
-    grp = _group(h5, name, h5.filename)
+    """One image's features from an open file, validated (ValueError naming the file and
+    the image when corrupt)."""
+    grp = _group(h5, name)
     data = {key: grp[key][()] for key in FEATURE_FIELDS}
     w, h = (int(v) for v in grp.attrs["image_size"])
-    return Features(**data, image_size=(w, h))
+    return validate_features(Features(**data, image_size=(w, h)), f"{h5.filename} '{name}'")
 
 
 def read_features(path: str | Path, name: str) -> Features:
@@ -55,48 +298,256 @@ def read_features(path: str | Path, name: str) -> Features:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"Features file not found: {path}. Run `plloc extract` first.")
-    with h5py.File(path, "r") as h5:
+    with open_h5(path) as h5:
         return read_features_from(h5, name)
 
 
-def list_images(h5: h5py.File) -> list[str]:
-    """Names of the complete image groups in an open features file."""
-    names: list[str] = []
+class FeatureFile:
+    """A features.h5 opened for reading: ``names``, ``entries`` (digests), ``identity``,
+    ``read(name)`` (validated, with a small cache). Use as a context manager."""
 
-    def visit(name, obj):
-        if isinstance(obj, h5py.Group) and obj.attrs.get("complete", False):
-            names.append(name)
+    def __init__(self, path: str | Path, cache_size: int = 64):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"Features file not found: {self.path}. Run `plloc extract` first.")
+        self.h5 = open_h5(self.path)
+        if self.h5.attrs.get("schema_version") != SCHEMA_VERSION:
+            v = self.h5.attrs.get("schema_version")
+            self.h5.close()
+            raise StageMismatch(
+                f"{self.path} is a features file of schema {v}, this plloc reads schema {SCHEMA_VERSION}: "
+                "re-extract it (`plloc extract ... --overwrite`)."
+            )
+        self.identity = read_identity(self.h5) or {}
+        self.entries = feature_entries(self.h5)
+        self.names = list(self.entries)
+        self._cache: dict[str, Features] = {}
+        self._cache_size = cache_size
 
-    h5.visititems(visit)
-    return sorted(names)
+    @property
+    def identity_digest(self) -> str:
+        return digest(self.identity)
+
+    def digest(self, name: str) -> str:
+        if name not in self.entries:
+            _group(self.h5, name)  # raises the KeyError / ValueError that names the problem
+        return self.entries[name]["digest"]
+
+    def read(self, name: str) -> Features:
+        if name not in self._cache:
+            if len(self._cache) >= self._cache_size:
+                self._cache.clear()
+            self._cache[name] = read_features_from(self.h5, name)
+        return self._cache[name]
+
+    def close(self) -> None:
+        self.h5.close()
+
+    def __enter__(self) -> FeatureFile:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
-def write_header(h5: h5py.File, config: dict) -> None:
-    h5.attrs["schema_version"] = SCHEMA_VERSION
-    h5.attrs["plloc_version"] = __version__
-    h5.attrs["config"] = json.dumps(config, sort_keys=True)
+# ---- matches.h5 --------------------------------------------------------------------------
 
 
-def read_config(h5: h5py.File) -> dict | None:
-    raw = h5.attrs.get("config")
-    return None if raw is None else json.loads(raw)
+def escape_name(name: str) -> str:
+    """Injective escape of an image name into one HDF5 path component."""
+    return name.replace("%", "%25").replace("/", "%2F")
+
+
+def unescape_name(key: str) -> str:
+    return key.replace("%2F", "/").replace("%25", "%")
+
+
+def pair_key(name0: str, name1: str) -> str:
+    return f"{escape_name(name0)}/{escape_name(name1)}"
+
+
+def write_matches(h5: h5py.File, name0: str, name1: str, matches: Matches, identity: dict) -> None:
+    """Write one pair; ``identity``: {"features0", "features1", "geometry"} digests."""
+    key = pair_key(name0, name1)
+    if key in h5:
+        del h5[key]
+    grp = h5.create_group(key)
+    for f in MATCH_FIELDS:
+        grp.create_dataset(f, data=np.ascontiguousarray(getattr(matches, f)))
+    for k, v in identity.items():
+        grp.attrs[k] = v
+    grp.attrs["complete"] = True
+
+
+def match_entries(h5: h5py.File) -> dict[tuple[str, str], dict]:
+    """Complete pairs of an open matches file: (name0, name1) -> their identity attrs."""
+    out = {}
+    for a, ga in h5.items():
+        if not isinstance(ga, h5py.Group):
+            continue
+        for b, gb in ga.items():
+            if (
+                isinstance(gb, h5py.Group)
+                and gb.attrs.get("complete", False)
+                and all(f in gb for f in MATCH_FIELDS)
+            ):
+                ident = {k: str(gb.attrs.get(k, "")) for k in ("features0", "features1", "geometry")}
+                out[unescape_name(a), unescape_name(b)] = ident
+    return out
+
+
+def list_pairs(h5: h5py.File) -> list[tuple[str, str]]:
+    """Complete pairs in an open matches file."""
+    return list(match_entries(h5))
+
+
+def validate_matches(m: Matches, counts0: tuple[int, int], counts1: tuple[int, int], where: str) -> Matches:
+    """Indices are within the two images' keypoint / line counts ((points, lines) each)."""
+    problems = []
+    for label, idx, n0, n1 in (
+        ("point", m.point_matches, counts0[0], counts1[0]),
+        ("line", m.line_matches, counts0[1], counts1[1]),
+    ):
+        if idx.ndim != 2 or idx.shape[1] != 2:
+            problems.append(f"{label} matches of shape {idx.shape} (want K x 2)")
+            continue
+        if len(idx) and (idx.min() < 0 or idx[:, 0].max() >= n0 or idx[:, 1].max() >= n1):
+            problems.append(f"{label} indices outside [0, {n0}) x [0, {n1})")
+    if len(m.point_scores) != len(m.point_matches) or len(m.line_scores) != len(m.line_matches):
+        problems.append("scores and matches of different lengths")
+    if len(m.line_flips) != len(m.line_matches):
+        problems.append("line flips and line matches of different lengths")
+    if problems:
+        raise ValueError(
+            f"{where}: invalid matches ({'; '.join(problems)}): they do not belong to these features. "
+            "Rerun `plloc match` with --overwrite."
+        )
+    return m
+
+
+def _read_pair(h5: h5py.File, name0: str, name1: str) -> tuple[Matches, dict] | None:
+    for a, b, swap in ((name0, name1, False), (name1, name0, True)):
+        grp = h5.get(pair_key(a, b))
+        if isinstance(grp, h5py.Group) and grp.attrs.get("complete", False):
+            m = Matches(**{f: grp[f][()] for f in MATCH_FIELDS})
+            ident = {k: str(grp.attrs.get(k, "")) for k in ("features0", "features1", "geometry")}
+            if swap:
+                m = m.swapped()
+                ident["features0"], ident["features1"] = ident["features1"], ident["features0"]
+            return m, ident
+    return None
+
+
+class MatchFile:
+    """A matches.h5 opened for reading. ``get(name0, name1, counts0, counts1)`` returns
+    validated ``Matches`` (also for a pair stored as (name1, name0), swapped); ``counts``
+    are (keypoints, lines) of each image. Use as a context manager."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"Matches file not found: {self.path}. Run `plloc match` first.")
+        self.h5 = open_h5(self.path)
+        if self.h5.attrs.get("schema_version") != SCHEMA_VERSION:
+            v = self.h5.attrs.get("schema_version")
+            self.h5.close()
+            raise StageMismatch(
+                f"{self.path} is a matches file of schema {v}, this plloc reads schema {SCHEMA_VERSION}: "
+                "rerun `plloc match ... --overwrite`."
+            )
+        self.identity = read_identity(self.h5) or {}
+
+    def get(
+        self,
+        name0: str,
+        name1: str,
+        counts0: tuple[int, int] | None = None,
+        counts1: tuple[int, int] | None = None,
+        digests: tuple[str, str] | None = None,
+    ) -> Matches:
+        """``digests``: the current feature digests of the two images; matches computed
+        from other features are refused."""
+        found = _read_pair(self.h5, name0, name1)
+        if found is None:
+            raise KeyError(f"No matches for the pair ({name0}, {name1}) in {self.path}.")
+        m, ident = found
+        if digests is not None and (ident["features0"], ident["features1"]) != tuple(digests):
+            raise StageMismatch(
+                f"{self.path}: the matches of ({name0}, {name1}) were computed from other features "
+                "than the current ones; rerun `plloc match` with --overwrite."
+            )
+        if counts0 is not None and counts1 is not None:
+            validate_matches(m, counts0, counts1, f"{self.path} ({name0}, {name1})")
+        return m
+
+    def close(self) -> None:
+        self.h5.close()
+
+    def __enter__(self) -> MatchFile:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def read_matches(path: str | Path, name0: str, name1: str) -> Matches:
+    """Matches of a pair (also found when stored as (name1, name0), then swapped)."""
+    with MatchFile(path) as mf:
+        return mf.get(name0, name1)
+
+
+def feature_counts(f: Features) -> tuple[int, int]:
+    return len(f.keypoints), len(f.lines)
+
+
+# ---- small array files (lines.h5 tracks) -----------------------------------------------
+
+
+def write_arrays(path: str | Path, arrays: dict[str, np.ndarray], identity: dict, **attrs) -> Path:
+    """A small h5 of named datasets with a header, written to a temp file and renamed."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as h5:
+        write_header(h5, identity, **attrs)
+        for k, v in arrays.items():
+            if v.dtype.kind in "OUS":
+                h5.create_dataset(k, data=np.asarray(v, dtype=object), dtype=h5py.string_dtype())
+            else:
+                h5[k] = v
+    os.replace(tmp, path)
+    return path
+
+
+def read_arrays_file(path: str | Path) -> tuple[dict[str, np.ndarray], dict | None, dict]:
+    """(datasets, identity, root attributes) of a file written by ``write_arrays``."""
+    with open_h5(path) as h5:
+        data = {}
+        for k, ds in h5.items():
+            v = ds[()]
+            if v.dtype.kind == "O":
+                v = np.array([x.decode() if isinstance(x, bytes) else x for x in v], dtype=object)
+            data[k] = v
+        return data, read_identity(h5), dict(h5.attrs)
 
 
 # ---- array caches (training pseudo ground truth) ----------------------------------
-# One flat dataset per name; '/' in names is stored as '|' (HDF5 would nest groups).
+# One flat dataset per name (escaped with ``escape_name``), each with an ``identity``
+# attribute (what it was computed from) and ``complete`` set last.
 
 
-def _key(name: str) -> str:
-    return name.replace("/", "|")
-
-
-def array_names(path: str | Path) -> list[str]:
-    """Names of the complete arrays in an array cache file."""
+def array_names(path: str | Path) -> dict[str, str | None]:
+    """Complete arrays of an array cache file: name -> the ``identity`` attribute it was
+    stored with (None when absent)."""
     try:
         with h5py.File(path, "r") as h5:
-            return [k.replace("|", "/") for k in h5 if h5[k].attrs.get("complete", False)]
+            return {
+                unescape_name(k): h5[k].attrs.get("identity")
+                for k in h5
+                if h5[k].attrs.get("complete", False)
+            }
     except OSError:
-        return []  # unreadable (killed mid-write): treated as empty, rebuilt
+        return {}  # unreadable (killed mid-write): treated as empty, rebuilt
 
 
 def append_array(path: str | Path, name: str, array: np.ndarray, attrs: dict | None = None) -> None:
@@ -107,7 +558,7 @@ def append_array(path: str | Path, name: str, array: np.ndarray, attrs: dict | N
         Path(path).unlink()  # corrupt partial file from a killed run
         h5 = h5py.File(path, "a")
     with h5:
-        key = _key(name)
+        key = escape_name(name)
         if key in h5:
             del h5[key]
         ds = h5.create_dataset(key, data=array, compression="gzip", compression_opts=1)
@@ -116,61 +567,16 @@ def append_array(path: str | Path, name: str, array: np.ndarray, attrs: dict | N
         ds.attrs["complete"] = True
 
 
-def read_arrays(path: str | Path) -> dict[str, np.ndarray]:
-    """All complete arrays of a cache file."""
-    with h5py.File(path, "r") as h5:
-        return {k.replace("|", "/"): h5[k][()] for k in h5 if h5[k].attrs.get("complete", False)}
-
-
-# ---- matches.h5 -----------------------------------------------------------------------
-# matches.h5 layout (schema 1): root attributes as features.h5 (schema_version,
-# plloc_version, config JSON); one group per pair at "<name0>/<name1>" where each name
-# has '/' replaced by '|' (so every pair is exactly two levels deep); datasets
-# point_matches (K x 2 int32: index into name0's keypoints, into name1's), point_scores
-# (K float32), line_matches (M x 2 int32), line_scores (M float32), line_flips (M bool:
-# endpoint 0 of name0's line corresponds to endpoint 1 of name1's); attribute complete.
-MATCH_FIELDS = ("point_matches", "point_scores", "line_matches", "line_scores", "line_flips")
-
-
-def pair_key(name0: str, name1: str) -> str:
-    return f"{_key(name0)}/{_key(name1)}"
-
-
-def write_matches(h5: h5py.File, name0: str, name1: str, matches: dict[str, np.ndarray]) -> None:
-    key = pair_key(name0, name1)
-    if key in h5:
-        del h5[key]
-    grp = h5.create_group(key)
-    for f in MATCH_FIELDS:
-        grp.create_dataset(f, data=np.ascontiguousarray(matches[f]))
-    grp.attrs["complete"] = True
-
-
-def list_pairs(h5: h5py.File) -> list[tuple[str, str]]:
-    """Complete pairs in an open matches file."""
-    out = []
-    for a in h5:
-        if not isinstance(h5[a], h5py.Group):
-            continue
-        for b in h5[a]:
-            if h5[a][b].attrs.get("complete", False):
-                out.append((a.replace("|", "/"), b.replace("|", "/")))
-    return out
-
-
-def read_matches(path: str | Path, name0: str, name1: str) -> dict[str, np.ndarray]:
-    """Matches of a pair; also finds the pair stored as (name1, name0) and swaps it
-    (columns swapped, flips unchanged)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"Matches file not found: {path}. Run `plloc match` first.")
-    with h5py.File(path, "r") as h5:
-        for a, b, swap in ((name0, name1, False), (name1, name0, True)):
-            key = pair_key(a, b)
-            if key in h5 and h5[key].attrs.get("complete", False):
-                out = {f: h5[key][f][()] for f in MATCH_FIELDS}
-                if swap:
-                    out["point_matches"] = out["point_matches"][:, ::-1].copy()
-                    out["line_matches"] = out["line_matches"][:, ::-1].copy()
-                return out
-    raise KeyError(f"No matches for the pair ({name0}, {name1}) in {path}.")
+def read_arrays(path: str | Path, names: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+    """Complete arrays of a cache file; with ``names`` (name -> identity), only those,
+    and each must carry that identity."""
+    with open_h5(path) as h5:
+        if names is None:
+            return {unescape_name(k): h5[k][()] for k in h5 if h5[k].attrs.get("complete", False)}
+        out = {}
+        for n, ident in names.items():
+            ds = h5.get(escape_name(n))
+            if ds is None or ds.attrs.get("identity") != ident:
+                raise StageMismatch(f"{path}: no up-to-date entry for {n}; rebuild the cache.")
+            out[n] = ds[()]
+        return out

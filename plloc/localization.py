@@ -2,31 +2,65 @@
 
 A *map* is the output folder of ``plloc triangulate`` (or ``plloc reconstruct``):
 ``model/`` (COLMAP, 3D points with their 2D observations), ``features.h5`` (database
-features), ``lines.h5`` (3D line tracks). For each query: retrieve the top-k database
-images (a pairs file, or plloc's VLAD), match query points and lines to each, turn
-matches into 2D-3D points (database keypoint -> its 3D point) and 2D-3D lines (database
-line -> its 3D track), and run ``plloc.estimate_pose``. Poses are cam_from_world; pixels
-COLMAP.
+features), ``lines.h5`` (3D line tracks) and ``map.json`` (which features, model and lines
+belong together). ``LocalizationMap.load`` refuses a map whose parts disagree. For each
+query: retrieve the top-k database images (a pairs file, or plloc's VLAD), match query
+points and lines to each, turn matches into 2D-3D points (database keypoint -> its 3D
+point; each query keypoint / 3D point pair counted once) and 2D-3D lines (database line ->
+its 3D track), and run ``plloc.estimate_pose``. Poses are cam_from_world; pixels COLMAP.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
+from .config import check_range, config_from_dict, option
 from .extractor import Extractor
-from .io import list_images, read_features_from
+from .io import FeatureFile, digest
 from .match import MatchConfig, match_pair
-from .pose import PoseResult, estimate_pose
+from .pose import PoseResult, check_camera, estimate_pose
 from .retrieval import VLAD
 from .types import Features
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LocalizationConfig:
+    """Options of ``plloc localize`` (and ``localize``)."""
+
+    num_retrieved: int = option(10, "database images retrieved (and matched) per query")
+    use_lines: bool = option(True, "use 2D-3D line matches (--no-lines: points only)", flag="--lines")
+    max_point_error: float = option(5.0, "RANSAC threshold on point reprojection errors (px)")
+    max_line_error: float = option(5.0, "RANSAC threshold on line errors (px)")
+    min_inliers: int = option(
+        30, "fewer point + line inliers than this is a failure (set on wrong-scene queries, README)"
+    )
+    min_inlier_ratio: float = option(0.05, "fewer inliers than this share of the 2D-3D matches is a failure")
+
+    def __post_init__(self):
+        check_range(self.num_retrieved, "num_retrieved", 1)
+        check_range(self.max_point_error, "max_point_error", 0.0)
+        check_range(self.max_line_error, "max_line_error", 0.0)
+        check_range(self.min_inliers, "min_inliers", 3)
+        check_range(self.min_inlier_ratio, "min_inlier_ratio", 0.0, 1.0)
+
+    @classmethod
+    def from_dict(cls, options: dict) -> LocalizationConfig:
+        return config_from_dict(cls, options, "localization")
+
+
+def _map_error(map_dir: Path, what: str) -> ValueError:
+    return ValueError(
+        f"The map {map_dir} is inconsistent: {what}. Rebuild it with `plloc triangulate ... --overwrite`."
+    )
 
 
 @dataclass
@@ -38,80 +72,150 @@ class LocalizationMap:
     line_segments: dict[tuple[str, int], np.ndarray]  # (image, 2D line) -> 3D segment 2 x 3
     vlad: VLAD
     global_desc: np.ndarray
+    num_points: int = 0
+    num_lines: int = 0
 
     @classmethod
     def load(cls, map_dir: str | Path, vocabulary: int = 64) -> LocalizationMap:
-        import pycolmap
-
+        """Load a map and check that its parts belong together (``map.json``, the model's
+        2D points against the features' keypoints, the lines' source model)."""
+        from .mapping.colmap import model_digest, read_reference
         from .mapping.export import read_tracks
 
         map_dir = Path(map_dir)
-        for need in ("model", "features.h5"):
+        for need in ("model", "features.h5", "map.json"):
             if not (map_dir / need).exists():
                 raise FileNotFoundError(
-                    f"{map_dir} is not a plloc map (no {need}): build one with `plloc triangulate`."
+                    f"{map_dir} is not a complete plloc map (no {need}): build one with `plloc triangulate`."
                 )
-        rec = pycolmap.Reconstruction(str(map_dir / "model"))
-        with h5py.File(map_dir / "features.h5", "r") as h5:
-            have = set(list_images(h5))
-            names = sorted(im.name for im in rec.images.values() if im.name in have)
-            feats = {n: read_features_from(h5, n) for n in names}
+        record = json.loads((map_dir / "map.json").read_text())
+        rec = read_reference(map_dir / "model")
+        if model_digest(rec) != record.get("model"):
+            raise _map_error(map_dir, "model/ is not the model the map was built with")
+        with FeatureFile(map_dir / "features.h5") as ff:
+            names = sorted(im.name for im in rec.images.values())
+            bad = [n for n in names if n not in ff.entries or ff.digest(n) != record["features"].get(n)]
+            if bad:
+                raise _map_error(
+                    map_dir, f"features.h5 does not hold the features of {bad[:3]} the model used"
+                )
+            feats = {n: ff.read(n) for n in names}
+            fid = ff.identity_digest
         point_ids, xyz = {}, {pid: p.xyz for pid, p in rec.points3D.items()}
         for im in rec.images.values():
-            if im.name not in feats:
-                continue
-            ids = np.full(len(feats[im.name].keypoints), -1, np.int64)
+            kp = feats[im.name].keypoints
+            if len(im.points2D) != len(kp) or (
+                len(kp) and np.abs(np.array([p.xy for p in im.points2D]) - kp).max() > 1e-3
+            ):
+                raise _map_error(map_dir, f"the 2D points of {im.name} in model/ are not its keypoints")
+            ids = np.full(len(kp), -1, np.int64)
             for k, p2 in enumerate(im.points2D):
-                if k < len(ids) and p2.has_point3D():
+                if p2.has_point3D():
                     ids[k] = p2.point3D_id
             point_ids[im.name] = ids
         segs = {}
+        ntracks = 0
         if (map_dir / "lines.h5").is_file():
-            tracks, tnames = read_tracks(map_dir / "lines.h5")
+            tracks, tnames, identity = read_tracks(map_dir / "lines.h5")
+            if (
+                identity is None
+                or digest(identity) != record.get("lines")
+                or identity.get("model") != record["model"]
+            ):
+                raise _map_error(map_dir, "lines.h5 was lifted from another model")
             for t in tracks:
                 for img, li in t.supports:
+                    if tnames[img] not in feats or li >= len(feats[tnames[img]].lines):
+                        raise _map_error(
+                            map_dir, f"lines.h5 refers to a line {li} of {tnames[img]} that does not exist"
+                        )
                     segs[(tnames[img], li)] = t.segment
-        cache = map_dir / f"vlad{vocabulary}.npz"
-        vlad = gd = None
-        if cache.is_file():
-            z = np.load(cache, allow_pickle=False)
-            if "names" in z and list(z["names"]) == names:  # else the map was rebuilt: recompute
-                vlad, gd = VLAD(z["centers"]), z["global"]
-        if vlad is None:
-            vlad = VLAD.fit([feats[n].descriptors for n in names], k=min(vocabulary, 8 * len(names)))
-            gd = np.stack([vlad.encode(feats[n].descriptors) for n in names])
-            tmp = cache.with_name(cache.stem + ".tmp.npz")
-            np.savez(tmp, centers=vlad.centers, names=np.array(names), **{"global": gd})
-            tmp.replace(cache)
-        return cls(names, feats, point_ids, xyz, segs, vlad, gd)
+            ntracks = len(tracks)
+        elif record.get("lines") is not None:
+            raise _map_error(map_dir, "lines.h5 is missing")
+        digests = {n: record["features"][n] for n in names}
+        vlad, gd = _load_vlad(map_dir, names, feats, fid, digests, vocabulary)
+        return cls(names, feats, point_ids, xyz, segs, vlad, gd, len(xyz), ntracks)
 
     def retrieve(self, feats: Features, k: int) -> list[str]:
         return self.vlad.top_k(self.vlad.encode(feats.descriptors), self.global_desc, self.names, k)
 
 
+def _load_vlad(map_dir: Path, names, feats, features_identity: str, digests: dict, vocabulary: int):
+    """The map's VLAD vocabulary and global descriptors, cached in ``vlad<k>.npz`` and
+    reused only when it was computed from these exact features."""
+    key = digest({"names": names, "features": features_identity, "digests": digests, "k": vocabulary})
+    cache = map_dir / f"vlad{vocabulary}.npz"
+    if cache.is_file():
+        try:
+            z = np.load(cache, allow_pickle=False)
+            if "key" in z and str(z["key"]) == key:
+                return VLAD(z["centers"]), z["global"]
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable cache: recomputed
+    vlad = VLAD.fit([feats[n].descriptors for n in names], k=min(vocabulary, 8 * len(names)))
+    gd = np.stack([vlad.encode(feats[n].descriptors) for n in names])
+    tmp = cache.with_name(cache.stem + ".tmp.npz")
+    np.savez(tmp, centers=vlad.centers, key=np.array(key), **{"global": gd})
+    os.replace(tmp, cache)
+    return vlad, gd
+
+
 def correspondences(
     query: Features, lmap: LocalizationMap, db_names: list[str], config: MatchConfig | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """2D-3D points (N x 2, N x 3) and lines (K x 2 x 2, K x 2 x 3) of a query."""
-    p2, p3, l2, l3 = [], [], [], []
+    """2D-3D points (N x 2, N x 3) and lines (K x 2 x 2, K x 2 x 3) of a query. A query
+    keypoint matched to the same 3D point through several database images is counted
+    once (likewise a query line and a 3D line), so inlier counts are counts of distinct
+    correspondences."""
+    pairs_p: set[tuple[int, int]] = set()
+    pairs_l: dict[tuple[int, int], np.ndarray] = {}
     for name in db_names:
         m = match_pair(query, lmap.features[name], config)
-        pm = m["point_matches"]
+        pm = m.point_matches
         ids = lmap.point_ids[name][pm[:, 1]] if len(pm) else np.zeros(0, np.int64)
-        ok = ids >= 0
-        p2.append(query.keypoints[pm[ok, 0]])
-        p3.append(np.array([lmap.xyz[i] for i in ids[ok]]).reshape(-1, 3))
-        for i, j in m["line_matches"]:
+        for qi, pid in zip(pm[ids >= 0, 0], ids[ids >= 0], strict=True):
+            pairs_p.add((int(qi), int(pid)))
+        for i, j in m.line_matches:
             seg = lmap.line_segments.get((name, int(j)))
             if seg is not None:
-                l2.append(query.lines[i])
-                l3.append(seg)  # 3D endpoints need no order: PoseLib's line error is to the infinite line
+                pairs_l.setdefault((int(i), id(seg)), seg)
+    pp = sorted(pairs_p)
+    ll = sorted(pairs_l)
     return (
-        np.concatenate(p2) if p2 else np.zeros((0, 2)),
-        np.concatenate(p3) if p3 else np.zeros((0, 3)),
-        np.array(l2).reshape(-1, 2, 2),
-        np.array(l3).reshape(-1, 2, 3),
+        query.keypoints[[q for q, _ in pp]].reshape(-1, 2).astype(np.float64),
+        np.array([lmap.xyz[p] for _, p in pp]).reshape(-1, 3),
+        query.lines[[i for i, _ in ll]].reshape(-1, 2, 2).astype(np.float64),
+        np.array([pairs_l[k] for k in ll]).reshape(-1, 2, 3),
     )
+
+
+def localize_one(
+    model: Extractor,
+    lmap: LocalizationMap,
+    image: np.ndarray,
+    camera: dict,
+    config: LocalizationConfig | None = None,
+    db_names: list[str] | None = None,
+    feats: Features | None = None,
+) -> PoseResult:
+    """Pose of one query image (RGB array) with its camera (COLMAP dict)."""
+    conf = config or LocalizationConfig()
+    feats = feats if feats is not None else model.extract(image)
+    db = db_names if db_names is not None else lmap.retrieve(feats, conf.num_retrieved)
+    db = [n for n in db if n in lmap.features]
+    if not db:
+        return PoseResult("failed", "no retrieved image is in the map")
+    p2, p3, l2, l3 = correspondences(feats, lmap, db)
+    opts = {
+        "max_point_error": conf.max_point_error,
+        "max_line_error": conf.max_line_error,
+        "min_inliers": conf.min_inliers,
+        "min_inlier_ratio": conf.min_inlier_ratio,
+    }
+    if conf.use_lines and len(l2):
+        return estimate_pose(p2, p3, camera, l2, l3, **opts)
+    return estimate_pose(p2, p3, camera, **opts)
 
 
 def localize(
@@ -120,25 +224,39 @@ def localize(
     queries: dict[str, np.ndarray | str | Path],
     cameras: dict[str, dict],
     retrieval: dict[str, list[str]] | None = None,
-    num_retrieved: int = 10,
-    use_lines: bool = True,
-    **pose_options,
+    config: LocalizationConfig | None = None,
+    features: dict[str, Features] | None = None,
+    **options,
 ) -> dict[str, PoseResult]:
-    """Localize query images (arrays or paths) with their cameras (COLMAP dicts)."""
+    """Localize query images (arrays or paths) with their cameras (COLMAP dicts).
+
+    A query whose image cannot be read, or whose camera does not fit its image, is
+    reported as failed (with the reason) and the others go on. ``features``: query
+    features already extracted (name -> Features), reused instead of extracting again.
+    """
     from .image import read_image
 
+    conf = config or LocalizationConfig.from_dict(options)
+    missing = sorted(set(queries) - set(cameras))
+    if missing:
+        raise ValueError(f"{len(missing)} query image(s) have no camera: {missing[:5]}.")
     out = {}
     for name in tqdm(sorted(queries), desc="localize", unit="query"):
-        img = queries[name]
-        img = read_image(img) if isinstance(img, (str, Path)) else img
-        feats = model.extract(img)
+        feats = (features or {}).get(name)
+        try:
+            img = queries[name]
+            if feats is None:
+                img = read_image(img) if isinstance(img, (str, Path)) else img
+                h, w = img.shape[:2]
+            else:
+                w, h = feats.image_size
+            check_camera(cameras[name], (w, h), where=f"query {name}")
+        except (FileNotFoundError, ValueError) as e:
+            logger.warning("Query %s failed: %s", name, e)
+            out[name] = PoseResult("failed", str(e).replace("\n", " "))
+            continue
         db = retrieval.get(name) if retrieval else None
-        db = [n for n in (db or lmap.retrieve(feats, num_retrieved)) if n in lmap.features]
-        p2, p3, l2, l3 = correspondences(feats, lmap, db)
-        if use_lines and len(l2):
-            out[name] = estimate_pose(p2, p3, cameras[name], l2, l3, **pose_options)
-        else:
-            out[name] = estimate_pose(p2, p3, cameras[name], **pose_options)
+        out[name] = localize_one(model, lmap, img, cameras[name], conf, db_names=db, feats=feats)
     return out
 
 
@@ -173,11 +291,38 @@ def evaluate(results: dict[str, PoseResult], gt: dict[str, np.ndarray]) -> dict[
     }
 
 
+TABLE_COLUMNS = {
+    "queries": "query images",
+    "failed": "queries without a pose",
+    "median_cm": "median camera-centre error (cm)",
+    "median_deg": "median rotation error (deg)",
+    "recall_5cm_5deg": "share within 5 cm and 5 deg",
+    "recall_2cm_2deg": "share within 2 cm and 2 deg",
+}
+
+
+def format_table(table: dict) -> str:
+    """The evaluation table (rows: variants, columns ``TABLE_COLUMNS``) with a legend."""
+    keys = list(TABLE_COLUMNS)
+    rows = [f"{'':<14}" + "".join(f"{k:>16}" for k in keys)]
+    for label, row in table.items():
+        cells = "".join(f"{row[k]:>16.3f}" if isinstance(row[k], float) else f"{row[k]:>16}" for k in keys)
+        rows.append(f"{label:<14}{cells}")
+    rows += [f"  {k:<16} {v}" for k, v in TABLE_COLUMNS.items()]
+    return "\n".join(rows)
+
+
+STATUS_HEADER = (
+    "# name status point_inliers line_inliers reason\n"
+    "# inliers: distinct 2D-3D correspondences (query keypoint, 3D point) and (query line, 3D line)\n"
+    "# consistent with the pose; a query keypoint can see one 3D point through several retrieved images\n"
+    "# but is counted once.\n"
+)
+
+
 def write_results(path: str | Path, results: dict[str, PoseResult]) -> Path:
     """``name qw qx qy qz tx ty tz`` (cam_from_world) for the localized queries and a
-    ``<path>.status`` file (``name status inliers_points inliers_lines reason``)."""
-    import os
-
+    ``<path>.status`` file (``name status point_inliers line_inliers reason``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rows, status = [], []
@@ -187,8 +332,9 @@ def write_results(path: str | Path, results: dict[str, PoseResult]) -> Path:
             q, t = r.qvec, r.t
             rows.append(f"{name} {' '.join(f'{v:.10f}' for v in q)} {' '.join(f'{v:.10f}' for v in t)}")
         status.append(f"{name} {r.status} {r.num_point_inliers} {r.num_line_inliers} {r.reason}".rstrip())
-    for p, text in ((path, rows), (path.with_name(path.name + ".status"), status)):
+    # the poses file stays header-free (hloc's format); the status file explains itself
+    for p, text, h in ((path, rows, ""), (path.with_name(path.name + ".status"), status, STATUS_HEADER)):
         tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text("\n".join(text) + ("\n" if text else ""))
+        tmp.write_text(h + "\n".join(text) + ("\n" if text else ""))
         os.replace(tmp, p)
     return path

@@ -1,25 +1,26 @@
-"""Matching stage: features.h5 + pairs -> matches.h5 (resumable, atomic).
+"""Matching stage: features.h5 + pairs -> matches.h5 (resumable, atomic, content-identified).
 
-Like extraction, the output is built in ``<output>.partial`` and renamed when every
-pair is done; a rerun skips pairs already matched with the same configuration.
+Like extraction, the output is built in ``<output>.partial`` and renamed when every pair
+is done (``plloc.io.stage_file``). matches.h5 records the matcher options and the identity
+of the features file; each pair records the digests of the two images' features (and of
+the known geometry that guided it). A rerun skips pairs whose record is current,
+recomputes pairs whose images were re-extracted, and refuses a file made with other
+options or from another features file unless ``overwrite``.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
-from .config import config_from_dict
-from .extract import _open_resumable
+from .config import check_range, config_from_dict, option
 from .geometry import sampson_mask
-from .io import list_images, list_pairs, read_features_from, write_matches
+from .io import FeatureFile, array_digest, match_entries, stage_file, write_matches
 from .matching import (
     LineMatchConfig,
     guided_line_mask,
@@ -27,36 +28,41 @@ from .matching import (
     match_points,
     two_view_geometry,
 )
-from .types import Features
+from .types import Features, Matches
 
 logger = logging.getLogger(__name__)
 
 
-@dataclass
+@dataclass(frozen=True)
 class MatchConfig:
     """Options of the matching stage.
 
-    ratio / min_similarity: point matcher options (None = plain mutual NN).
-    lines: ``LineMatchConfig`` fields.
-    guided: restrict line matching to the candidates allowed by the two-view geometry:
-        the known fundamental matrix when there is one, else the homography or
-        fundamental matrix fitted to the point matches.
+    lines: the line matcher's options (``LineMatchConfig``).
     epipolar_threshold: with known poses (``run(..., fundamentals=...)``, what
-        ``plloc triangulate`` does): points are matched (mutual NN) only among pairs
-        within this Sampson distance (px).
+        ``plloc triangulate --guided`` does): points are matched (mutual NN) only among
+        pairs within this Sampson distance (px).
     """
 
-    ratio: float | None = None
-    min_similarity: float | None = None
-    guided: bool = False
-    epipolar_threshold: float | None = None
-    lines: dict = field(default_factory=dict)
+    ratio: float | None = option(None, "point ratio test (default: plain mutual NN)")
+    min_similarity: float | None = option(None, "minimum cosine similarity of a point match")
+    guided: bool = option(
+        False, "restrict line matches to the two-view geometry of the point matches (or known poses)"
+    )
+    epipolar_threshold: float | None = option(None, "pose-guided point matching (px)", cli=False)
+    lines: LineMatchConfig = field(default_factory=LineMatchConfig)
+
+    def __post_init__(self):
+        check_range(self.ratio, "ratio", 0.0, 1.0, allow_none=True)
+        check_range(self.min_similarity, "min_similarity", -1.0, 1.0, allow_none=True)
+        check_range(self.epipolar_threshold, "epipolar_threshold", 0.0, allow_none=True)
+        if isinstance(self.lines, dict):
+            object.__setattr__(self, "lines", LineMatchConfig.from_dict(self.lines))
+        if not isinstance(self.lines, LineMatchConfig):
+            raise ValueError(f"lines must be a LineMatchConfig or a dict, got {type(self.lines).__name__}.")
 
     @classmethod
     def from_dict(cls, options: dict) -> MatchConfig:
-        conf = config_from_dict(cls, options, "matching")
-        conf.lines = LineMatchConfig.from_dict(conf.lines).to_dict()
-        return conf
+        return config_from_dict(cls, options, "matching")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -64,13 +70,18 @@ class MatchConfig:
 
 def match_pair(
     f0: Features, f1: Features, config: MatchConfig | None = None, F: np.ndarray | None = None
-) -> dict[str, np.ndarray]:
-    """Point and line matches of two images' features (the matches.h5 fields).
+) -> Matches:
+    """Point and line matches of two images' features.
 
     F: fundamental matrix of the pair from known poses (x1^T F x0 = 0, COLMAP-convention
-    pixels); used when ``config.epipolar_threshold`` is set.
+    pixels); used when ``config.epipolar_threshold`` is set or ``config.guided``.
     """
     conf = config or MatchConfig()
+    if f0.descriptors.shape[1:] != f1.descriptors.shape[1:]:
+        raise ValueError(
+            f"Descriptors of {f0.descriptors.shape[1]} and {f1.descriptors.shape[1]} dimensions cannot be "
+            "matched: extract all images with the same model."
+        )
     known = conf.epipolar_threshold is not None
     pcand = None
     if known:
@@ -82,10 +93,10 @@ def match_pair(
     )
     cand = None
     if conf.guided and len(f0.lines) and len(f1.lines):
-        geometry = ("fundamental", F) if known else two_view_geometry(f0.keypoints, f1.keypoints, pm)
+        geometry = ("fundamental", F) if F is not None else two_view_geometry(f0.keypoints, f1.keypoints, pm)
         cand = guided_line_mask(f0.lines, f1.lines, geometry)
-    lm, ls, lf = match_lines(f0.line_descriptors, f1.line_descriptors, candidates=cand, **conf.lines)
-    return {"point_matches": pm, "point_scores": ps, "line_matches": lm, "line_scores": ls, "line_flips": lf}
+    lm, ls, lf = match_lines(f0.line_descriptors, f1.line_descriptors, candidates=cand, **asdict(conf.lines))
+    return Matches(pm, ps, lm, ls, lf)
 
 
 def check_pairs(pairs: list[tuple[str, str]], available: list[str], source) -> None:
@@ -96,6 +107,22 @@ def check_pairs(pairs: list[tuple[str, str]], available: list[str], source) -> N
             f"{len(missing)} image(s) of the pairs are not in {source}: {missing[:5]}"
             f"{' ...' if len(missing) > 5 else ''}. Extract them first or fix the pairs file."
         )
+    selfpairs = [p for p in pairs if p[0] == p[1]]
+    if selfpairs:
+        raise ValueError(
+            f"The pairs list holds {len(selfpairs)} image(s) paired with themselves: {selfpairs[:3]}."
+        )
+
+
+def unique_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Pairs without repeats (a pair and its reverse are one pair), first order kept."""
+    seen, out = set(), []
+    for a, b in pairs:
+        key = (a, b) if a <= b else (b, a)
+        if key not in seen:
+            seen.add(key)
+            out.append((a, b))
+    return out
 
 
 def run(
@@ -109,45 +136,42 @@ def run(
     """Match every pair of images of ``features`` into ``output`` (layout in ``plloc.io``).
 
     fundamentals: ``(name0, name1) -> F`` from known poses, needed when
-    ``config.epipolar_threshold`` is set (pose-guided matching).
+    ``config.epipolar_threshold`` is set (pose-guided matching); F is part of each pair's
+    identity then.
     """
     conf = config or MatchConfig()
+    uses_f = conf.epipolar_threshold is not None or (conf.guided and fundamentals is not None)
     if conf.epipolar_threshold is not None and fundamentals is None:
         raise ValueError("epipolar_threshold needs known poses: pass fundamentals=(name0, name1) -> F.")
-    features, output = Path(features), Path(output)
-    if not features.is_file():
-        raise FileNotFoundError(f"Features file not found: {features}. Run `plloc extract` first.")
-    output.parent.mkdir(parents=True, exist_ok=True)
-    partial = output.with_name(output.name + ".partial")
-    with h5py.File(features, "r") as fh:
-        check_pairs(pairs, list_images(fh), features)
-        out = _open_resumable(
-            output, partial, {"matching": conf.to_dict(), "features": features.name}, overwrite
-        )
-        try:
-            done = set(list_pairs(out))
-            todo = [p for p in pairs if p not in done and p[::-1] not in done]
-            logger.info("Matching %d pairs (%d already done) into %s", len(todo), len(done), output)
-            cache: dict[str, Features] = {}
+    output = Path(output)
+    pairs = unique_pairs(pairs)
+    with FeatureFile(features) as ff:
+        check_pairs(pairs, ff.names, features)
+        identity = {"stage": "matches", "matching": conf.to_dict(), "features": ff.identity_digest}
+        with stage_file(output, identity, "matches", overwrite) as out:
+            stored = match_entries(out)
 
-            def get(name: str) -> Features:
-                if name not in cache:
-                    if len(cache) > 64:
-                        cache.clear()
-                    cache[name] = read_features_from(fh, name)
-                return cache[name]
+            def want(a: str, b: str) -> tuple[dict, np.ndarray | None]:
+                F = fundamentals(a, b) if uses_f else None
+                geo = array_digest(np.asarray(F, np.float64)) if F is not None else ""
+                return {"features0": ff.digest(a), "features1": ff.digest(b), "geometry": geo}, F
 
-            for a, b in tqdm(todo, desc="match", unit="pair", disable=not todo):
-                f0, f1 = get(a), get(b)
-                if f0.descriptors.shape[1:] != f1.descriptors.shape[1:]:
-                    raise ValueError(
-                        f"Descriptors of {a} ({f0.descriptors.shape[1]}-d) and {b} "
-                        f"({f1.descriptors.shape[1]}-d) differ: extract all images with the same model."
-                    )
-                F = fundamentals(a, b) if conf.epipolar_threshold is not None else None
-                write_matches(out, a, b, match_pair(f0, f1, conf, F))
+            todo, stale = [], 0
+            for a, b in pairs:
+                key = (b, a) if (b, a) in stored and (a, b) not in stored else (a, b)
+                ident, F = want(*key)
+                if stored.get(key) == ident:
+                    continue
+                stale += key in stored
+                todo.append((key, ident, F))
+            if stale:
+                logger.warning(
+                    "%d pair(s) were matched from other features or poses; matching them again.", stale
+                )
+            logger.info(
+                "Matching %d pairs (%d already done) into %s", len(todo), len(pairs) - len(todo), output
+            )
+            for (a, b), ident, F in tqdm(todo, desc="match", unit="pair", disable=not todo):
+                write_matches(out, a, b, match_pair(ff.read(a), ff.read(b), conf, F), ident)
                 out.flush()
-        finally:
-            out.close()
-    os.replace(partial, output)
     return output

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from .config import config_from_dict
+from .config import check_choice, check_range, config_from_dict, option
 from .geometry import (
     along,
     homog_lines,
@@ -171,7 +171,7 @@ def sinkhorn_log(scores: torch.Tensor, bin_score: float, iterations: int) -> tor
     return z + u[:, None] + v[None, :] - norm
 
 
-@dataclass
+@dataclass(frozen=True)
 class LineMatchConfig:
     """Line matcher options (defaults chosen by ``pipelines/evaluate_matching.py --sweep``
     on boat 1->2 and graf 1->2 with ALIKED-n16 endpoint descriptors, see README).
@@ -183,18 +183,21 @@ class LineMatchConfig:
     method: "sinkhorn" or "nn" (mutual nearest neighbour on the line similarity).
     """
 
-    method: str = "sinkhorn"
-    temperature: float = 0.02
-    bin_similarity: float = 0.5
-    iterations: int = 50
-    threshold: float = 0.2
+    method: str = option("sinkhorn", "line matcher", choices=("sinkhorn", "nn"), flag="--line-method")
+    temperature: float = option(0.02, "similarity scale of the OT logits", cli=False)
+    bin_similarity: float = option(0.5, "similarity at which the dustbin is as likely as a match", cli=False)
+    iterations: int = option(50, "Sinkhorn iterations", cli=False)
+    threshold: float = option(0.2, "minimum assignment probability of a line match", cli=False)
+
+    def __post_init__(self):
+        check_choice(self.method, ("sinkhorn", "nn"), "line matcher method")
+        check_range(self.temperature, "line temperature", 1e-6)
+        check_range(self.iterations, "Sinkhorn iterations", 1)
+        check_range(self.threshold, "line match threshold", 0.0, 1.0)
 
     @classmethod
     def from_dict(cls, options: dict) -> LineMatchConfig:
-        conf = config_from_dict(cls, options, "line matcher")
-        if conf.method not in ("sinkhorn", "nn"):
-            raise ValueError(f"Line matcher method must be 'sinkhorn' or 'nn', not {conf.method!r}.")
-        return conf
+        return config_from_dict(cls, options, "line matcher")
 
     def to_dict(self) -> dict:
         return asdict(self)

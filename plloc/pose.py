@@ -82,6 +82,34 @@ def camera_dict(camera) -> dict:
     raise ValueError(f"camera must be a COLMAP-style dict or a pycolmap.Camera, not {type(camera).__name__}.")
 
 
+def check_camera(camera, image_size: tuple[int, int] | None = None, where: str = "camera") -> dict:
+    """A validated COLMAP-style camera dict: a known COLMAP model, the right number of
+    parameters, and (when ``image_size`` (w, h) is given) the size of that image.
+    ValueError naming ``where`` and the problem otherwise."""
+    import pycolmap
+
+    cam = camera_dict(camera)
+    valid = [m for m in pycolmap.CameraModelId.__members__ if m not in ("INVALID",)]
+    if cam["model"] not in valid:
+        raise ValueError(f"{where}: unknown camera model {cam['model']!r}; COLMAP models are {valid}.")
+    if cam["width"] <= 0 or cam["height"] <= 0:
+        raise ValueError(f"{where}: camera size {cam['width']} x {cam['height']} must be positive.")
+    ref = pycolmap.Camera.create_from_model_name(1, cam["model"], 1.0, cam["width"], cam["height"])
+    if len(cam["params"]) != len(ref.params):
+        raise ValueError(
+            f"{where}: a {cam['model']} camera takes {len(ref.params)} parameters ({ref.params_info}), "
+            f"got {len(cam['params'])}."
+        )
+    if not np.isfinite(cam["params"]).all():
+        raise ValueError(f"{where}: camera parameters must be finite numbers.")
+    if image_size is not None and (cam["width"], cam["height"]) != tuple(int(v) for v in image_size):
+        raise ValueError(
+            f"{where}: the camera is for {cam['width']} x {cam['height']} images but the image is "
+            f"{image_size[0]} x {image_size[1]}; give the intrinsics of this image size."
+        )
+    return cam
+
+
 def _array(x, shape_tail: tuple[int, ...], name: str) -> np.ndarray:
     a = np.asarray(x, np.float64)
     if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail:
@@ -101,6 +129,7 @@ def estimate_pose(
     max_point_error: float = 5.0,
     max_line_error: float = 5.0,
     min_inliers: int = 6,
+    min_inlier_ratio: float = 0.0,
     max_iterations: int = 100000,
     refine: bool = True,
 ) -> PoseResult:
@@ -116,6 +145,7 @@ def estimate_pose(
         max_line_error: RANSAC threshold on the line error (px, distance of the 2D
             endpoints to the projected 3D line).
         min_inliers: fewer point + line inliers than this reports a failure.
+        min_inlier_ratio: so does an inlier share of the correspondences below this.
 
     Returns:
         ``PoseResult``; with lines the solver is PoseLib's P3P / P2P1LL / P1P2LL / P3LL
@@ -134,7 +164,7 @@ def estimate_pose(
     l3 = _array(lines3D, (2, 3), "lines3D") if use_lines else np.zeros((0, 2, 3))
     if len(l2) != len(l3):
         raise ValueError(f"lines2D ({len(l2)}) and lines3D ({len(l3)}) must have the same length.")
-    cam = camera_dict(camera)
+    cam = check_camera(camera)
     empty = {"point_inliers": np.zeros(len(p2), bool), "line_inliers": np.zeros(len(l2), bool)}
     if len(p2) + len(l2) < MIN_POINTS or len(p2) < 1 and len(l2) < 3:
         return PoseResult("failed", f"too few correspondences ({len(p2)} points, {len(l2)} lines)", **empty)
@@ -164,6 +194,14 @@ def estimate_pose(
         return PoseResult(
             "failed",
             f"only {int(pin.sum())} point and {int(lin.sum())} line inliers (< {min_inliers})",
+            **empty,
+        )
+    total = len(p2) + len(l2)
+    if n < min_inlier_ratio * total:
+        return PoseResult(
+            "failed",
+            f"only {n} of {total} correspondences are inliers (< {min_inlier_ratio:.0%}): "
+            "the query is probably not in the map",
             **empty,
         )
     return PoseResult("ok", "", R, t, int(pin.sum()), int(lin.sum()), pin, lin)

@@ -71,3 +71,44 @@ class Features:
             f"Features({len(self.keypoints)} keypoints, {len(self.lines)} lines, "
             f"image {w}x{h}, dim {self.descriptors.shape[1]})"
         )
+
+
+MATCH_FIELDS = ("point_matches", "point_scores", "line_matches", "line_scores", "line_flips")
+
+
+@dataclass
+class Matches:
+    """Point and line matches of one image pair (name0, name1).
+
+    Attributes:
+        point_matches: K x 2 int32, indices into image 0's and image 1's keypoints.
+        point_scores: K float32 (cosine similarity).
+        line_matches: M x 2 int32, indices into the two images' lines.
+        line_scores: M float32 (assignment probability).
+        line_flips: M bool: endpoint 0 of image 0's line corresponds to endpoint 1 of
+            image 1's.
+    """
+
+    point_matches: np.ndarray
+    point_scores: np.ndarray
+    line_matches: np.ndarray
+    line_scores: np.ndarray
+    line_flips: np.ndarray
+
+    @classmethod
+    def empty(cls) -> Matches:
+        z = np.zeros((0, 2), np.int32)
+        return cls(z, np.zeros(0, np.float32), z.copy(), np.zeros(0, np.float32), np.zeros(0, bool))
+
+    def swapped(self) -> Matches:
+        """The same matches seen from (name1, name0): columns swapped, flips unchanged."""
+        return Matches(
+            self.point_matches[:, ::-1].copy(),
+            self.point_scores,
+            self.line_matches[:, ::-1].copy(),
+            self.line_scores,
+            self.line_flips,
+        )
+
+    def __repr__(self) -> str:
+        return f"Matches({len(self.point_matches)} points, {len(self.line_matches)} lines)"

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .types import Features
+from .types import Features, Matches
 
 SHIFT = 4  # cv2 fixed-point sub-pixel bits
 
@@ -36,13 +36,28 @@ def _palette(n: int) -> np.ndarray:
     return cv2.cvtColor(hsv[None], cv2.COLOR_HSV2BGR)[0].astype(int)
 
 
-def draw_features(image: np.ndarray, feats: Features, max_lines: int | None = None) -> np.ndarray:
-    """Keypoints (red dots) and line segments (green) over a dimmed image (BGR uint8)."""
+def _label(canvas: np.ndarray, lines: list[str], origin=(10, 24)) -> None:
+    """White text with a dark outline (readable on any image)."""
+    x, y = origin
+    for k, text in enumerate(lines):
+        for col, th in (((0, 0, 0), 4), ((255, 255, 255), 1)):
+            cv2.putText(canvas, text, (x, y + 24 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.6, col, th, cv2.LINE_AA)
+
+
+def draw_features(
+    image: np.ndarray, feats: Features, max_lines: int | None = None, name: str | None = None
+) -> np.ndarray:
+    """Keypoints (red dots) and line segments (green) over a dimmed image (BGR uint8),
+    with a legend giving their counts."""
     canvas = (_bgr(image) * 0.6).astype(np.uint8)
-    for seg in feats.lines[:max_lines]:
+    segs = feats.lines[:max_lines]
+    for seg in segs:
         cv2.line(canvas, _pt(seg[0]), _pt(seg[1]), (60, 230, 60), 1, cv2.LINE_AA, SHIFT)
     for p in feats.keypoints:
         cv2.circle(canvas, _pt(p), 2 << SHIFT, (40, 40, 255), -1, cv2.LINE_AA, SHIFT)
+    text = [name] if name else []
+    text.append(f"red: {len(feats.keypoints)} keypoints   green: {len(segs)} line segments")
+    _label(canvas, text)
     return canvas
 
 
@@ -51,12 +66,20 @@ def draw_matches(
     image1: np.ndarray,
     f0: Features,
     f1: Features,
-    matches: dict[str, np.ndarray],
+    matches: Matches,
     H: np.ndarray | None = None,
-    max_points: int = 300,
+    max_points: int = 100,
     max_lines: int = 200,
+    names: tuple[str, str] | None = None,
+    point_inliers: np.ndarray | None = None,
+    seed: int = 0,
 ) -> np.ndarray:
-    """Side-by-side pair: top, point matches; bottom, line matches (BGR uint8)."""
+    """Side-by-side pair: top, point matches; bottom, line matches (BGR uint8).
+
+    At most ``max_points`` point matches are drawn (the inliers when ``point_inliers``,
+    a bool mask over the matches, is given; else a fixed random sample), so the picture
+    stays readable; the labels give the image names and the full counts.
+    """
     from .evaluation import line_match_errors, point_errors
 
     a, b = _bgr(image0), _bgr(image1)
@@ -74,25 +97,43 @@ def draw_matches(
             return _palette(n)
         return np.where(ok[:, None], np.array([[60, 220, 60]]), np.array([[50, 50, 240]]))
 
-    pm = matches["point_matches"][:max_points]
+    pm_all = matches.point_matches
+    sel = np.arange(len(pm_all))
+    if point_inliers is not None:
+        sel = sel[np.asarray(point_inliers, bool)]
+    if len(sel) > max_points:
+        sel = np.sort(np.random.default_rng(seed).choice(sel, max_points, replace=False))
+    pm = pm_all[sel]
     top = canvas()
     ok = None if H is None else point_errors(f0.keypoints, f1.keypoints, pm, H) <= 3.0
     for (i, j), col in zip(pm, colours(ok, len(pm)), strict=True):
         p, q = f0.keypoints[i], f1.keypoints[j] + np.array([off, 0])
         cv2.line(top, _pt(p), _pt(q), tuple(int(c) for c in col), 1, cv2.LINE_AA, SHIFT)
-    lm = matches["line_matches"][:max_lines]
+        for x in (p, q):
+            cv2.circle(top, _pt(x), 2 << SHIFT, tuple(int(c) for c in col), -1, cv2.LINE_AA, SHIFT)
+    lm = matches.line_matches[:max_lines]
     bottom = canvas()
-    ok = None if H is None else line_match_errors(f0.lines, f1.lines, lm, H) <= 3.0
-    for (i, j), col in zip(lm, colours(ok, len(lm)), strict=True):
+    ok_l = None if H is None else line_match_errors(f0.lines, f1.lines, lm, H) <= 3.0
+    for (i, j), col in zip(lm, colours(ok_l, len(lm)), strict=True):
         colour = tuple(int(c) for c in col)
         s0, s1 = f0.lines[i], f1.lines[j] + np.array([off, 0])
         cv2.line(bottom, _pt(s0[0]), _pt(s0[1]), colour, 2, cv2.LINE_AA, SHIFT)
         cv2.line(bottom, _pt(s1[0]), _pt(s1[1]), colour, 2, cv2.LINE_AA, SHIFT)
-    for c, text in (
-        (top, f"{len(matches['point_matches'])} point matches"),
-        (bottom, f"{len(matches['line_matches'])} line matches"),
-    ):
-        cv2.putText(c, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+    n0, n1 = names or ("image 0", "image 1")
+    what = "inliers" if point_inliers is not None else "matches"
+    shown = (
+        f"{len(pm)} of {len(pm_all)} point {what} drawn"
+        if len(pm) < len(pm_all)
+        else f"{len(pm)} point {what}"
+    )
+    legend = " (green: correct within 3 px, red: wrong)" if H is not None else ""
+    _label(top, [f"{n0} ({len(f0.keypoints)} keypoints)", shown + legend])
+    _label(top, [f"{n1} ({len(f1.keypoints)} keypoints)"], origin=(off + 10, 24))
+    lshown = (
+        f"{len(lm)} of {len(matches.line_matches)}" if len(lm) < len(matches.line_matches) else f"{len(lm)}"
+    )
+    _label(bottom, [f"{n0} ({len(f0.lines)} lines)", f"{lshown} line matches drawn" + legend])
+    _label(bottom, [f"{n1} ({len(f1.lines)} lines)"], origin=(off + 10, 24))
     return np.concatenate([top, bottom], axis=0)
 
 

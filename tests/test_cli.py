@@ -35,8 +35,10 @@ def test_extract_cli_layout_and_resume(image_dir, random_checkpoint, tmp_path):
     proc = plloc_cli(*args)
     assert "Features written" in proc.stdout
     with h5py.File(out, "r") as h5:
-        assert h5.attrs["schema_version"] == 1 and h5.attrs["plloc_version"] == plloc.__version__
-        assert json.loads(h5.attrs["config"])["extractor"]["max_keypoints"] == 64
+        assert h5.attrs["schema_version"] == 2 and h5.attrs["plloc_version"] == plloc.__version__
+        identity = json.loads(h5.attrs["identity"])
+        assert identity["extractor"]["max_keypoints"] == 64
+        assert identity["weights_sha256"] == plloc.io.file_sha256(random_checkpoint)
         grp = h5["sub/b.jpg"]
         assert grp["keypoints"].shape == (64, 2) and grp["keypoints"].dtype == np.float32
         assert grp["descriptors"].shape == (64, 128)
@@ -57,7 +59,7 @@ def test_extract_cli_layout_and_resume(image_dir, random_checkpoint, tmp_path):
     assert "0 images (3 already done)" in proc.stderr
     # a different configuration is refused unless --overwrite
     proc = plloc_cli(*args[:-1], 32, check=False)
-    assert proc.returncode == 2 and "different configuration" in proc.stderr
+    assert proc.returncode == 2 and "other inputs or options" in proc.stderr and "--overwrite" in proc.stderr
     plloc_cli(*args[:-1], 32, "--overwrite")
     assert len(plloc.read_features(out, "c.png")) == 32
 

@@ -70,7 +70,10 @@ def test_localize_synthetic_7scenes(tmp_path):
     mine = {ln.split()[0]: np.array(ln.split()[1:], float) for ln in res.read_text().splitlines()}
     for n in names:
         assert np.abs(mine[n][4:] - np.array(gt[n][4:], float)).max() < 0.05  # same poses as the scene run
-    assert all(" ok " in ln for ln in res.with_name("poses.txt.status").read_text().splitlines())
+    status = [
+        ln for ln in res.with_name("poses.txt.status").read_text().splitlines() if not ln.startswith("#")
+    ]
+    assert len(status) == 2 and all(" ok " in ln for ln in status)
     # queries through a smaller network input (--resize): same poses within a few cm
     proc = plloc_cli(
         "localize", "--map", out / "map", "--queries", root / "synth", "--intrinsics", intr,

@@ -98,8 +98,8 @@ def test_exports_roundtrip(tmp_path):
     pts = np.random.default_rng(0).normal(size=(50, 3))
     assert np.allclose(read_ply_points(write_ply_points(tmp_path / "p.ply", pts)), pts)
     tracks = [LineTrack(segs[0], [(0, 3), (1, 5)]), LineTrack(segs[1], [(2, 1)])]
-    back, names = read_tracks(write_tracks(tmp_path / "t.h5", tracks, ["a", "b", "c"]))
-    assert names == ["a", "b", "c"] and back[0].supports == [(0, 3), (1, 5)]
+    back, names, ident = read_tracks(write_tracks(tmp_path / "t.h5", tracks, ["a", "b", "c"], {"model": "x"}))
+    assert names == ["a", "b", "c"] and back[0].supports == [(0, 3), (1, 5)] and ident == {"model": "x"}
     assert np.allclose(back[1].segment, segs[1])
 
 

@@ -216,13 +216,13 @@ def test_match_stage_layout_resume_and_reverse(feature_file, tmp_path):
     match_stage.run(feature_file, pairs, out)
     with h5py.File(out, "r") as h5:
         assert sorted(list_pairs(h5)) == sorted(pairs)
-        grp = h5["a.png/sub|b.png"]
+        grp = h5["a.png/sub%2Fb.png"]
         assert grp["point_matches"].dtype == np.int32 and grp["point_matches"].shape[1] == 2
         assert grp["line_flips"].dtype == bool
     m = read_matches(out, "a.png", "sub/b.png")
     r = read_matches(out, "sub/b.png", "a.png")
-    assert len(m["point_matches"]) >= 45 and len(m["line_matches"]) >= 15
-    assert (r["point_matches"] == m["point_matches"][:, ::-1]).all()
+    assert len(m.point_matches) >= 45 and len(m.line_matches) >= 15
+    assert (r.point_matches == m.point_matches[:, ::-1]).all()
     # a rerun with one more pair only matches the new one; the output stays complete
     match_stage.run(feature_file, [*pairs, ("sub/b.png", "c.png")], out)
     with h5py.File(out, "r") as h5:
@@ -298,7 +298,7 @@ def test_boat_matching_bars():
     f0, f1 = (model.extract(im) for im in ims)
     H = load_oxford_homography(root / "H1to2p")
     m = match_stage.match_pair(f0, f1)
-    perr = point_errors(f0.keypoints, f1.keypoints, m["point_matches"], H)
+    perr = point_errors(f0.keypoints, f1.keypoints, m.point_matches, H)
     assert (perr <= 3).mean() >= 0.85
-    lerr = line_match_errors(f0.lines, f1.lines, m["line_matches"], H)
+    lerr = line_match_errors(f0.lines, f1.lines, m.line_matches, H)
     assert len(lerr) >= 100 and (lerr[:100] <= 3).mean() >= 0.8

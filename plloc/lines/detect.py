@@ -66,16 +66,19 @@ class LineConfig:
     df_min_gradient: float = 1.0  # image gradient (0-255 scale) below which angle is undefined
     df_validate: bool = True  # NFA test in DF mode
 
+    def __post_init__(self):
+        if self.refine not in ("none", "std", "adv"):
+            raise ValueError(f"refine must be 'none', 'std' or 'adv', got {self.refine!r}.")
+        if not 0 < self.ang_th < 180:
+            raise ValueError(f"ang_th must be in (0, 180) degrees, got {self.ang_th}.")
+        if self.scale <= 0 or self.df_seed_stride < 1 or not 0 < self.df_seed_fraction <= 1:
+            raise ValueError("scale must be > 0, df_seed_stride >= 1, df_seed_fraction in (0, 1].")
+        if self.max_lines is not None and self.max_lines < 0:
+            raise ValueError(f"max_lines must be >= 0 or None, got {self.max_lines}.")
+
     @classmethod
     def from_dict(cls, options: dict) -> LineConfig:
-        conf = config_from_dict(cls, options, "line")
-        if conf.refine not in ("none", "std", "adv"):
-            raise ValueError(f"refine must be 'none', 'std' or 'adv', got {conf.refine!r}.")
-        if not 0 < conf.ang_th < 180:
-            raise ValueError(f"ang_th must be in (0, 180) degrees, got {conf.ang_th}.")
-        if conf.scale <= 0 or conf.df_seed_stride < 1 or not 0 < conf.df_seed_fraction <= 1:
-            raise ValueError("scale must be > 0, df_seed_stride >= 1, df_seed_fraction in (0, 1].")
-        return conf
+        return config_from_dict(cls, options, "line")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -98,7 +101,25 @@ def _finish(raw: np.ndarray, to_px, conf: LineConfig) -> tuple[np.ndarray, np.nd
     return lines[order], np.sqrt(length[order]).astype(np.float32)
 
 
+_COMPILED = False
+
+
+def _announce_compilation() -> None:
+    global _COMPILED
+    if _COMPILED:
+        return
+    _COMPILED = True
+    from ..runtime import numba_cache_is_warm
+
+    if not numba_cache_is_warm("_lsd_core"):
+        logger.info(
+            "First run: compiling plloc's line detector (numba, about 15 s on 2 cores); "
+            "the result is cached for later runs."
+        )
+
+
 def _run_core(modgrad, uc, us, seeds, conf: LineConfig, refine: bool, validate: bool, size_hw):
+    _announce_compilation()
     prec = math.pi * conf.ang_th / 180.0
     p = conf.ang_th / 180.0
     h, w = size_hw

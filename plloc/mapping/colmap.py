@@ -6,6 +6,7 @@ the top-left pixel at (0.5, 0.5)) is plloc's. Poses are COLMAP's ``cam_from_worl
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from pathlib import Path
 
@@ -25,10 +26,91 @@ def read_reference(path: str | Path) -> pycolmap.Reconstruction:
         raise FileNotFoundError(
             f"{path} holds no COLMAP model (cameras.txt/images.txt or cameras.bin/images.bin)."
         )
-    rec = pycolmap.Reconstruction(str(path))
+    try:
+        rec = pycolmap.Reconstruction(str(path))
+    except Exception as e:  # noqa: BLE001 - pycolmap raises plain RuntimeError/ValueError on bad files
+        msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+        raise ValueError(
+            f"Cannot read the COLMAP model {path}: {msg[:200]}. Check that every image's camera "
+            "(and frame) exists and that the files are complete."
+        ) from None
     if rec.num_images() == 0:
         raise ValueError(f"The reference model {path} has no images.")
+    for cam in rec.cameras.values():
+        if not cam.verify_params():
+            raise ValueError(
+                f"Camera {cam.camera_id} of {path} has {len(cam.params)} parameters, which do not fit "
+                f"its model {cam.model.name}."
+            )
+    unposed = sorted(im.name for im in rec.images.values() if not im.has_pose)
+    if unposed:
+        raise ValueError(f"{len(unposed)} image(s) of {path} have no pose: {unposed[:5]}.")
     return rec
+
+
+def subset_model(rec: pycolmap.Reconstruction, names: list[str], source) -> pycolmap.Reconstruction:
+    """A new model with only the named images (and their cameras, rigs and frames), no points."""
+    have = {im.name: im for im in rec.images.values()}
+    missing = sorted(set(names) - set(have))
+    if missing:
+        raise ValueError(f"{len(missing)} image(s) of the list are not in the model {source}: {missing[:5]}.")
+    if not names:
+        raise ValueError("The image list is empty.")
+    out = pycolmap.Reconstruction()
+    keep = [have[n] for n in sorted(set(names))]
+    for cid in sorted({im.camera_id for im in keep}):
+        out.add_camera(rec.cameras[cid])
+    frames = {im.frame_id for im in keep}
+    for rig_id in sorted({rec.frames[f].rig_id for f in frames}):
+        out.add_rig(rec.rigs[rig_id])
+    for f in sorted(frames):
+        src = rec.frames[f]
+        frame = pycolmap.Frame(frame_id=f, rig_id=src.rig_id)
+        for d in src.data_ids:
+            if d.sensor_id.type != pycolmap.SensorType.CAMERA or d.id in {im.image_id for im in keep}:
+                frame.add_data_id(d)
+        frame.rig_from_world = src.rig_from_world
+        out.add_frame(frame)
+    for im in keep:
+        out.add_image(
+            pycolmap.Image(name=im.name, camera_id=im.camera_id, image_id=im.image_id, frame_id=im.frame_id)
+        )
+    for f in sorted(frames):
+        out.register_frame(f)
+    return out
+
+
+def undistort(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
+    """Pixels (N x 2, COLMAP convention) of a distorted camera -> the pixels of the ideal
+    pinhole camera with the same calibration matrix (identity for pinhole models)."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    if camera.model.name in ("SIMPLE_PINHOLE", "PINHOLE") or len(xy) == 0:
+        return xy
+    n = np.asarray(camera.cam_from_img(xy), np.float64).reshape(-1, 2)
+    K = camera.calibration_matrix()
+    return n @ K[:2, :2].T + K[:2, 2]
+
+
+def model_digest(rec: pycolmap.Reconstruction) -> str:
+    """Content digest of a model: cameras, image poses, 2D points and 3D points."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for cid in sorted(rec.cameras):
+        c = rec.cameras[cid]
+        h.update(f"{cid}{c.model.name}{c.width}{c.height}".encode())
+        h.update(np.asarray(c.params, np.float64).tobytes())
+    for iid in sorted(rec.images):
+        im = rec.images[iid]
+        h.update(f"{iid}{im.name}{im.camera_id}".encode())
+        if im.has_pose:
+            h.update(np.asarray(im.cam_from_world().matrix(), np.float64).tobytes())
+        xy = np.array([p.xy for p in im.points2D], np.float64).reshape(-1, 2)
+        h.update(xy.tobytes())
+    for pid in sorted(rec.points3D):
+        h.update(np.int64(pid).tobytes())
+        h.update(np.asarray(rec.points3D[pid].xyz, np.float64).tobytes())
+    return h.hexdigest()
 
 
 def check_image_names(rec: pycolmap.Reconstruction, image_dir: str | Path) -> list[str]:
@@ -110,10 +192,17 @@ def triangulate(
     opts.triangulation.min_angle = min_angle
     opts.mapper.filter_max_reproj_error = max_reproj_error
     opts.mapper.filter_min_tri_angle = min_angle
+    with quiet_colmap():
+        return pycolmap.triangulate_points(rec, str(db_path), str(image_dir), str(output), options=opts)
+
+
+@contextlib.contextmanager
+def quiet_colmap():
+    """COLMAP's own log (INFO and WARNING lines) only with -v / DEBUG logging."""
     level = pycolmap.logging.minloglevel
     if not logger.isEnabledFor(logging.DEBUG):
-        pycolmap.logging.minloglevel = 1  # COLMAP's per-image INFO lines only with -v
+        pycolmap.logging.minloglevel = 2
     try:
-        return pycolmap.triangulate_points(rec, str(db_path), str(image_dir), str(output), options=opts)
+        yield
     finally:
         pycolmap.logging.minloglevel = level

@@ -81,80 +81,165 @@ def write_ply_points(path: str | Path, points: np.ndarray, colors: np.ndarray | 
     return path
 
 
-def write_tracks(path: str | Path, tracks: list[LineTrack], image_names: list[str]) -> Path:
-    """h5: ``segments`` (T x 2 x 3), ``track_offsets`` (T+1), ``supports`` (S x 2 int32:
-    image index, 2D line index), ``image_names`` (the index's names)."""
-    import h5py
+def write_tracks(path: str | Path, tracks: list[LineTrack], image_names: list[str], identity: dict) -> Path:
+    """lines.h5: ``segments`` (T x 2 x 3, world), ``track_offsets`` (T+1), ``supports``
+    (S x 2 int32: image index, 2D line index), ``image_names`` (the index's names); the
+    root attribute ``identity`` records what the lines were lifted from."""
+    from ..io import write_arrays
 
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     segs = np.array([t.segment for t in tracks], np.float64).reshape(-1, 2, 3)
     sup = [np.asarray(t.supports, np.int32).reshape(-1, 2) for t in tracks]
     offsets = np.cumsum([0] + [len(s) for s in sup])
-    with h5py.File(tmp, "w") as h5:
-        h5["segments"] = segs
-        h5["track_offsets"] = offsets
-        h5["supports"] = np.concatenate(sup) if sup else np.zeros((0, 2), np.int32)
-        h5["image_names"] = np.array(image_names, dtype=h5py.string_dtype())
-        h5.attrs["frame"] = "world"
-    os.replace(tmp, path)
-    return path
+    arrays = {
+        "segments": segs,
+        "track_offsets": offsets,
+        "supports": np.concatenate(sup) if sup else np.zeros((0, 2), np.int32),
+        "image_names": np.array(image_names, dtype=object),
+    }
+    return write_arrays(path, arrays, identity, frame="world")
 
 
-def read_tracks(path: str | Path) -> tuple[list[LineTrack], list[str]]:
-    import h5py
+def read_tracks(path: str | Path) -> tuple[list[LineTrack], list[str], dict | None]:
+    """(tracks, image names, identity) of a lines.h5, validated."""
+    from ..io import read_arrays_file
 
-    with h5py.File(path, "r") as h5:
-        segs, off, sup = h5["segments"][()], h5["track_offsets"][()], h5["supports"][()]
-        names = [n.decode() if isinstance(n, bytes) else n for n in h5["image_names"][()]]
+    data, identity, _ = read_arrays_file(path)
+    need = ("segments", "track_offsets", "supports", "image_names")
+    if any(k not in data for k in need):
+        raise ValueError(f"{path} is not a plloc lines file (needs {need}).")
+    segs, off, sup, names = (data[k] for k in need)
+    names = [str(n) for n in names]
+    ok = (
+        segs.ndim == 3
+        and segs.shape[1:] == (2, 3)
+        and len(off) == len(segs) + 1
+        and (len(off) == 0 or (off[0] == 0 and off[-1] == len(sup) and (np.diff(off) >= 0).all()))
+        and (len(sup) == 0 or (sup.min() >= 0 and sup[:, 0].max() < len(names)))
+        and np.isfinite(segs).all()
+    )
+    if not ok:
+        raise ValueError(f"{path} is corrupt (inconsistent segments, offsets or supports); rebuild the map.")
     tracks = [
         LineTrack(segs[i], [tuple(map(int, s)) for s in sup[off[i] : off[i + 1]]]) for i in range(len(segs))
     ]
-    return tracks, names
+    return tracks, names, identity
+
+
+def export_map(rec, tracks, views, names, output: Path, lines_identity: dict | None) -> dict:
+    """lines.h5, lines.obj, lines.ply (when lines were lifted), points.ply and
+    top_view.png in ``output``."""
+    segs = np.array([t.segment for t in tracks]).reshape(-1, 2, 3)
+    pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+    cols = np.array([p.color for p in rec.points3D.values()]).reshape(-1, 3)
+    cams = [np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose]
+    out = {}
+    if lines_identity is not None:
+        out["lines_h5"] = write_tracks(output / "lines.h5", tracks, names, lines_identity)
+        out["lines_obj"] = write_obj(output / "lines.obj", segs)
+        out["lines_ply"] = write_ply_lines(output / "lines.ply", segs)
+    out["points_ply"] = write_ply_points(output / "points.ply", pts, cols)
+    out["top_view"] = top_view_png(output / "top_view.png", pts, segs, cams)
+    return out
+
+
+def _nice_length(x: float) -> float:
+    """The largest 1, 2 or 5 x 10^k not above x."""
+    k = np.floor(np.log10(max(x, 1e-12)))
+    for m in (5, 2, 1):
+        if m * 10**k <= x:
+            return float(m * 10**k)
+    return float(10**k)
 
 
 def top_view_png(
     path: str | Path,
     points: np.ndarray,
     segments: np.ndarray,
-    centers: np.ndarray | None = None,
-    up: np.ndarray | None = None,
+    cameras: list[np.ndarray] | None = None,
     size: int = 1000,
+    units: str = "m",
 ) -> Path:
-    """Orthographic view from above: along ``up`` (e.g. the cameras' mean up direction)
-    when given, else along the scene's least-spread axis (PCA); points grey, lines
-    green, cameras red."""
+    """Orthographic view from above (along the cameras' mean up direction, else the
+    scene's least-spread axis), framed on the 2nd-98th percentile of the map so stray
+    points do not shrink it: points grey, 3D lines green, cameras red frusta, with a
+    legend (counts) and a scale bar in map units.
+
+    cameras: 3 x 4 cam_from_world matrices.
+    """
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     segs = np.asarray(segments, np.float64).reshape(-1, 2, 3)
-    allp = np.concatenate([pts, segs.reshape(-1, 3)] + ([np.asarray(centers)] if centers is not None else []))
+    cams = [np.asarray(c, np.float64) for c in (cameras or [])]
+    centers = np.array([-c[:, :3].T @ c[:, 3] for c in cams]).reshape(-1, 3)
+    mapp = np.concatenate([pts, segs.reshape(-1, 3)])
+    allp = mapp if len(mapp) else centers
     if len(allp) == 0:
         raise ValueError("Nothing to draw: no points, lines or cameras.")
     mu = np.median(allp, 0)
-    if up is not None:
-        u = np.asarray(up, np.float64) / np.linalg.norm(up)
-        a = np.linalg.svd((allp - mu) - np.outer((allp - mu) @ u, u), full_matrices=False)[2][0]
+    if cams:
+        u = -np.mean([c[1, :3] for c in cams], axis=0)  # image y points down
+        u /= max(np.linalg.norm(u), 1e-12)
+        flat = (allp - mu) - np.outer((allp - mu) @ u, u)
+        a = np.linalg.svd(flat, full_matrices=False)[2][0] if len(flat) > 1 else np.cross(u, [1.0, 0, 0])
+        a /= max(np.linalg.norm(a), 1e-12)
         basis = np.stack([a, np.cross(u, a)])
     else:
         basis = np.linalg.svd(allp - mu, full_matrices=False)[2][:2]
-    proj = lambda x: (np.asarray(x).reshape(-1, 3) - mu) @ basis.T  # noqa: E731
+
+    def proj(x):
+        return (np.asarray(x, np.float64).reshape(-1, 3) - mu) @ basis.T
+
     q = proj(allp)
     lo, hi = np.percentile(q, 2, axis=0), np.percentile(q, 98, axis=0)
-    if centers is not None:
+    if len(centers):  # cameras near the map are framed too; far ones are left off the picture
         qc = proj(centers)
-        lo, hi = np.minimum(lo, qc.min(0)), np.maximum(hi, qc.max(0))
-    scale = (size - 40) / max(float((hi - lo).max()), 1e-9)
-    to_px = lambda x: ((proj(x) - lo) * scale + 20).astype(np.int32)  # noqa: E731
+        span = max(float((hi - lo).max()), 1e-9)
+        near = (qc >= lo - span).all(1) & (qc <= hi + span).all(1)
+        if near.any():
+            lo, hi = np.minimum(lo, qc[near].min(0)), np.maximum(hi, qc[near].max(0))
+    span = max(float((hi - lo).max()), 1e-9)
+    margin = 60
+    scale = (size - 2 * margin) / span
+    offset = (size - (hi - lo) * scale) / 2
+
+    def to_px(x):
+        p = (proj(x) - lo) * scale + offset
+        return np.round(np.c_[p[:, 0], size - p[:, 1]] * 16).astype(np.int64)  # y up, 4-bit subpixel
+
     canvas = np.full((size, size, 3), 255, np.uint8)
+    grey, green, red = (150, 150, 150), (40, 150, 40), (40, 40, 220)
     for p in to_px(pts):
-        cv2.circle(canvas, tuple(int(v) for v in p), 1, (150, 150, 150), -1)
-    for a, b in to_px(segs.reshape(-1, 3)).reshape(-1, 2, 2):
-        cv2.line(canvas, tuple(int(v) for v in a), tuple(int(v) for v in b), (40, 160, 40), 1, cv2.LINE_AA)
-    if centers is not None:
-        for p in to_px(centers):
-            cv2.circle(canvas, tuple(int(v) for v in p), 4, (40, 40, 220), -1)
+        cv2.circle(canvas, (int(p[0]), int(p[1])), 16, grey, -1, cv2.LINE_AA, 4)
+    for a_, b_ in to_px(segs.reshape(-1, 3)).reshape(-1, 2, 2):
+        cv2.line(canvas, tuple(map(int, a_)), tuple(map(int, b_)), green, 1, cv2.LINE_AA, 4)
+    flen = 0.04 * span
+    for c, ctr in zip(cams, centers, strict=True):
+        d, r = c[2, :3], c[0, :3]
+        corners = [ctr + flen * (d + s * 0.6 * r) for s in (-1, 1)]
+        pc, p0, p1 = (tuple(map(int, v)) for v in to_px(np.stack([ctr, *corners])))
+        for x0, x1 in ((pc, p0), (pc, p1), (p0, p1)):
+            cv2.line(canvas, x0, x1, red, 1, cv2.LINE_AA, 4)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    legend = [
+        (grey, f"3D points ({len(pts)})"),
+        (green, f"3D lines ({len(segs)})"),
+        (red, f"cameras ({len(cams)})"),
+    ]
+    for k, (col, text) in enumerate(legend):
+        y = 24 + 22 * k
+        cv2.rectangle(canvas, (14, y - 10), (30, y + 2), col, -1)
+        cv2.putText(canvas, text, (38, y + 2), font, 0.5, (30, 30, 30), 1, cv2.LINE_AA)
+    bar = _nice_length(0.25 * span)
+    x0, y0 = 20, size - 24
+    x1 = x0 + int(round(bar * scale))
+    cv2.line(canvas, (x0, y0), (x1, y0), (30, 30, 30), 2)
+    for x in (x0, x1):
+        cv2.line(canvas, (x, y0 - 5), (x, y0 + 5), (30, 30, 30), 2)
+    cv2.putText(canvas, f"{bar:g} {units}", (x0, y0 - 10), font, 0.5, (30, 30, 30), 1, cv2.LINE_AA)
+    cv2.putText(canvas, "top view", (size - 100, 24), font, 0.5, (30, 30, 30), 1, cv2.LINE_AA)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.png")
-    cv2.imwrite(str(tmp), canvas)
+    if not cv2.imwrite(str(tmp), canvas):
+        raise ValueError(f"Cannot write {path}: use a .png path in a writable folder.")
     os.replace(tmp, path)
     return path

@@ -340,13 +340,19 @@ def track_errors(views: list[View], tracks: list[LineTrack]) -> np.ndarray:
 
 
 def views_from_reconstruction(rec, lines_by_name: dict[str, np.ndarray]) -> tuple[list[View], list[str]]:
-    """Views of a pycolmap Reconstruction's registered images (pinhole-type cameras)."""
+    """Views of a pycolmap Reconstruction's registered images. Cameras with distortion
+    are replaced by the pinhole camera with their calibration matrix and the 2D line
+    endpoints are undistorted into it (``colmap.undistort``)."""
+    from .colmap import undistort
+
     names, views = [], []
     for im in sorted(rec.images.values(), key=lambda x: x.name):
-        if im.name not in lines_by_name:
+        if im.name not in lines_by_name or not im.has_pose:
             continue
         P = np.asarray(im.cam_from_world().matrix())
-        K = rec.cameras[im.camera_id].calibration_matrix()
-        views.append(View(K, P[:, :3], P[:, 3], np.asarray(lines_by_name[im.name], np.float64)))
+        cam = rec.cameras[im.camera_id]
+        segs = np.asarray(lines_by_name[im.name], np.float64).reshape(-1, 2, 2)
+        segs = undistort(cam, segs.reshape(-1, 2)).reshape(-1, 2, 2)
+        views.append(View(cam.calibration_matrix(), P[:, :3], P[:, 3], segs))
         names.append(im.name)
     return views, names

@@ -12,24 +12,62 @@ from __future__ import annotations
 
 import logging
 import shutil
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pycolmap
 
 from .. import extract, match
+from ..config import check_choice, config_from_dict, option
 from ..extractor import Extractor, load_model
-from ..io import read_features_from, read_matches
+from ..io import FeatureFile
 from ..pairs import exhaustive_pairs, write_pairs
-from .lines3d import track_errors
-from .triangulation import TriangulationResult, export_map, lift_scene_lines
+from .colmap import model_digest, quiet_colmap
+from .export import export_map
+from .lines3d import LiftConfig, track_errors
+from .triangulation import TriangulationResult, lift_scene_lines, read_pair_matches, write_map_identity
+
+CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig:
+    """Options of unknown-pose SfM (``plloc reconstruct``)."""
+
+    mapper: str = option("incremental", "COLMAP mapper", choices=("incremental", "global"))
+    camera_mode: str = option("per_folder", "which images share a camera", choices=CAMERA_MODES)
+    camera_model: str = option("SIMPLE_RADIAL", "COLMAP camera model of the new cameras")
+    camera_params: tuple[float, ...] | None = option(
+        None, "known intrinsics (COLMAP pixels), kept fixed", cli=False
+    )
+    lines: bool = option(True, "lift 3D lines (--no-lines: points only)")
+
+    def __post_init__(self):
+        check_choice(self.mapper, ("incremental", "global"), "mapper")
+        check_choice(self.camera_mode, CAMERA_MODES, "camera_mode")
+        if not hasattr(pycolmap.CameraModelId, self.camera_model) or self.camera_model == "INVALID":
+            valid = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+            raise ValueError(f"Unknown camera model {self.camera_model!r}; valid models: {valid}.")
+        if self.camera_params is not None:
+            object.__setattr__(self, "camera_params", tuple(float(p) for p in self.camera_params))
+            cam = pycolmap.Camera.create_from_model_name(1, self.camera_model, 1.0, 100, 100)
+            if len(self.camera_params) != len(cam.params):
+                raise ValueError(
+                    f"{self.camera_model} takes {len(cam.params)} parameters ({cam.params_info}), "
+                    f"got {len(self.camera_params)}."
+                )
+
+    @classmethod
+    def from_dict(cls, options: dict) -> ReconstructionConfig:
+        return config_from_dict(cls, options, "reconstruction")
+
 
 logger = logging.getLogger(__name__)
 
 
 def _database(
-    db_path: Path, images: Path, names: list[str], features: Path, matches: Path, pairs, camera_mode, reader
+    db_path: Path, images: Path, names: list[str], features: Path, pair_matches, camera_mode, reader
 ):
     db_path.unlink(missing_ok=True)
     pycolmap.Database.open(str(db_path)).close()  # creates the tables
@@ -37,13 +75,12 @@ def _database(
     db = pycolmap.Database.open(str(db_path))
     try:
         ids = {im.name: im.image_id for im in db.read_all_images()}
-        with h5py.File(features, "r") as fh:
+        with FeatureFile(features) as ff:
             for n in names:
-                db.write_keypoints(ids[n], read_features_from(fh, n).keypoints.astype(np.float32))
-        for a, b in pairs:
-            m = read_matches(matches, a, b)["point_matches"]
-            if len(m):
-                db.write_matches(ids[a], ids[b], m.astype(np.uint32))
+                db.write_keypoints(ids[n], ff.read(n).keypoints.astype(np.float32))
+        for (a, b), m in pair_matches.items():
+            if len(m.point_matches):
+                db.write_matches(ids[a], ids[b], m.point_matches.astype(np.uint32))
     finally:
         db.close()
 
@@ -52,53 +89,56 @@ def reconstruct(
     images: str | Path,
     output: str | Path,
     model: Extractor | None = None,
-    mapper: str = "incremental",
-    camera_mode: str = "per_folder",
-    camera_model: str = "SIMPLE_RADIAL",
-    camera_params: list[float] | None = None,
-    lines: bool = True,
+    config: ReconstructionConfig | None = None,
+    lift_config: LiftConfig | None = None,
+    overwrite: bool = False,
+    **options,
 ) -> TriangulationResult:
     """Recover poses and structure of a folder of images.
 
     Args:
-        mapper: "incremental" (pycolmap.incremental_mapping) or "global"
-            (pycolmap.global_mapping, for large collections).
-        camera_mode: "auto", "single", "per_folder" or "per_image" (COLMAP's modes).
-        camera_model, camera_params: COLMAP camera model and, when known, its parameters
-            (COLMAP pixels, e.g. PINHOLE [fx, fy, cx, cy]); refined by bundle adjustment.
+        config: ``ReconstructionConfig`` (or its fields as keyword ``options``): mapper
+            "incremental" (pycolmap.incremental_mapping) or "global"
+            (pycolmap.global_mapping, for large collections); camera_mode "auto",
+            "single", "per_folder" or "per_image"; camera_model and, when known,
+            camera_params (COLMAP pixels, e.g. PINHOLE [fx, fy, cx, cy]), kept fixed.
+        overwrite: recompute the cached features and matches.
     """
+    conf = config or ReconstructionConfig.from_dict(options)
     images, output = Path(images), Path(output)
     output.mkdir(parents=True, exist_ok=True)
     names = extract.list_image_files(images)
     if len(names) < 2:
         raise ValueError(f"Need at least two images in {images} to reconstruct, found {len(names)}.")
-    modes = {"auto": "AUTO", "single": "SINGLE", "per_folder": "PER_FOLDER", "per_image": "PER_IMAGE"}
-    if camera_mode not in modes or mapper not in ("incremental", "global"):
-        raise ValueError("camera_mode: auto|single|per_folder|per_image; mapper: incremental|global.")
     model = model or load_model(max_keypoints=2048)
-    feats = extract.run(model, images, output / "features.h5", names=names)
+    feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
+    with FeatureFile(feats) as ff:
+        names = [n for n in names if n in ff.entries]  # unreadable images were skipped with a warning
     pairs = exhaustive_pairs(names)
     write_pairs(output / "pairs.txt", pairs)
-    matches = match.run(feats, pairs, output / "matches.h5")
+    matches = match.run(feats, pairs, output / "matches.h5", overwrite=overwrite)
+    (output / "map.json").unlink(missing_ok=True)
     db_path = output / "database.db"
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = camera_model
-    if camera_params is not None:
-        reader.camera_params = ",".join(str(float(p)) for p in camera_params)
-    mode = getattr(pycolmap.CameraMode, modes[camera_mode])
-    _database(db_path, images, names, feats, matches, pairs, mode, reader)
-    pycolmap.verify_matches(str(db_path), str(output / "pairs.txt"))
+    reader.camera_model = conf.camera_model
+    if conf.camera_params is not None:
+        reader.camera_params = ",".join(str(float(p)) for p in conf.camera_params)
+    mode = getattr(pycolmap.CameraMode, conf.camera_mode.upper())
+    pair_matches = read_pair_matches(names, feats, matches, pairs)
     sfm = output / "sfm.partial"
     shutil.rmtree(sfm, ignore_errors=True)
     sfm.mkdir()
-    if mapper == "global":
-        recs = pycolmap.global_mapping(str(db_path), str(images), str(sfm))
-    else:
-        opts = pycolmap.IncrementalPipelineOptions()
-        if camera_params is not None:  # known intrinsics stay fixed
-            opts.ba_refine_focal_length = False
-            opts.ba_refine_extra_params = False
-        recs = pycolmap.incremental_mapping(str(db_path), str(images), str(sfm), options=opts)
+    with quiet_colmap():
+        _database(db_path, images, names, feats, pair_matches, mode, reader)
+        pycolmap.verify_matches(str(db_path), str(output / "pairs.txt"))
+        if conf.mapper == "global":
+            recs = pycolmap.global_mapping(str(db_path), str(images), str(sfm))
+        else:
+            opts = pycolmap.IncrementalPipelineOptions()
+            if conf.camera_params is not None:  # known intrinsics stay fixed
+                opts.ba_refine_focal_length = False
+                opts.ba_refine_extra_params = False
+            recs = pycolmap.incremental_mapping(str(db_path), str(images), str(sfm), options=opts)
     if not recs:
         raise RuntimeError(
             f"COLMAP registered no model from {len(names)} images: too few verified matches. "
@@ -115,8 +155,18 @@ def reconstruct(
     rec.write_text(str(final))
     shutil.rmtree(sfm, ignore_errors=True)
     result = TriangulationResult(rec, final, feats, matches, pairs, unreg)
-    if lines:
-        tracks, views, vnames = lift_scene_lines(rec, feats, matches, pairs)
+    for stale in ("lines.h5", "lines.obj", "lines.ply"):
+        (output / stale).unlink(missing_ok=True)
+    lines_identity = None
+    if conf.lines:
+        lift = lift_config or LiftConfig()
+        reg = {im.name for im in rec.images.values() if im.has_pose}
+        pm = {k: v for k, v in pair_matches.items() if k[0] in reg and k[1] in reg}
+        tracks, views, vnames = lift_scene_lines(rec, feats, pm, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
-        result.outputs = export_map(rec, tracks, views, vnames, output)
+        lines_identity = {"stage": "lines", "model": model_digest(rec), "lift": asdict(lift)}
+        result.outputs = export_map(rec, tracks, views, vnames, output, lines_identity)
+    else:
+        result.outputs = export_map(rec, [], [], [], output, None)
+    result.outputs["map"] = write_map_identity(output, rec, feats, lines_identity)
     return result

@@ -1,41 +1,80 @@
-"""Point triangulation with known poses: extract -> pairs -> match -> COLMAP -> 3D points.
+"""Point triangulation with known poses: extract -> pairs -> match -> COLMAP -> 3D points + lines.
 
-``triangulate(images, reference, output)`` is the library call behind
-``plloc triangulate``. Everything it computes is cached in ``output`` (features.h5,
-pairs.txt, matches.h5, database.db) so a rerun resumes; the model goes to
-``output/model`` (COLMAP binary + text).
+``triangulate_scene(images, reference, output)`` is the library call behind
+``plloc triangulate``. Its stage files are cached in ``output`` (features.h5, pairs.txt,
+matches.h5) and identified by content (``plloc.io``), so a rerun resumes and a rerun with
+other weights or options is refused unless ``overwrite``; the database, the model
+(``output/model``, COLMAP binary + text), the 3D lines and ``map.json`` (the identity of
+the map's parts, checked by ``LocalizationMap.load``) are rebuilt every run.
+
+Cameras of any COLMAP model are accepted: keypoints and lines are undistorted with the
+camera model (``colmap.undistort``) for the pose-based verification and the line
+lifting; COLMAP's triangulation handles the distortion itself.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import shutil
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import h5py
 import numpy as np
 from tqdm import tqdm
 
 from .. import extract, match
+from ..config import check_range, config_from_dict, option
 from ..extractor import Extractor, load_model
 from ..geometry import sampson_error
-from ..io import read_features_from, read_matches
+from ..io import FeatureFile, MatchFile, digest, feature_counts
 from ..pairs import pose_pairs, write_pairs
 from .colmap import (
     check_image_names,
     create_database,
     fundamental_from_poses,
+    model_digest,
     pose_matrix,
     read_reference,
+    subset_model,
     triangulate,
+    undistort,
     write_two_view,
 )
 from .depth import correct_points_with_depth
-from .export import top_view_png, write_obj, write_ply_lines, write_ply_points, write_tracks
+from .export import export_map
 from .lines3d import LiftConfig, lift_lines, track_errors, views_from_reconstruction
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TriangulationConfig:
+    """Options of known-pose mapping (``plloc triangulate``)."""
+
+    num_neighbors: int = option(10, "pairs: nearest cameras matched with each image (known poses)")
+    max_angle: float = option(90.0, "pairs: largest viewing-direction difference of a pair (deg)")
+    max_error: float = option(4.0, "verification: largest Sampson distance under the known poses (px)")
+    max_reproj_error: float = option(4.0, "COLMAP: largest reprojection error of a 3D point (px)")
+    min_angle: float = option(1.5, "COLMAP: smallest triangulation angle of a 3D point (deg)")
+    guided: bool = option(
+        False,
+        "pose-guided point matching (candidates within --max-error px Sampson distance): "
+        "more points, less accurate",
+    )
+    lines: bool = option(True, "lift 3D lines (--no-lines: points only)")
+
+    def __post_init__(self):
+        check_range(self.num_neighbors, "num_neighbors", 1)
+        check_range(self.max_angle, "max_angle", 0.0, 180.0)
+        check_range(self.max_error, "max_error", 0.0)
+        check_range(self.max_reproj_error, "max_reproj_error", 0.0)
+        check_range(self.min_angle, "min_angle", 0.0, 90.0)
+
+    @classmethod
+    def from_dict(cls, options: dict) -> TriangulationConfig:
+        return config_from_dict(cls, options, "triangulation")
 
 
 @dataclass
@@ -68,69 +107,78 @@ class TriangulationResult:
         }
 
 
-def lift_scene_lines(rec, features: Path, matches: Path, pairs, config: LiftConfig | None = None):
-    """3D line tracks of a model from the cached features and line matches."""
-    with h5py.File(features, "r") as fh:
-        lines = {im.name: read_features_from(fh, im.name).lines for im in rec.images.values()}
+def read_pair_matches(names, features: Path, matches: Path, pairs) -> dict[tuple[str, str], object]:
+    """Validated matches of the pairs among ``names`` (read before anything is written:
+    indices out of range, or matches of other features, are refused here)."""
+    names = set(names)
+    out = {}
+    with FeatureFile(features) as ff, MatchFile(matches) as mf:
+        counts = {n: feature_counts(ff.read(n)) for n in names if n in ff.entries}
+        for a, b in pairs:
+            if a in counts and b in counts:
+                out[a, b] = mf.get(a, b, counts[a], counts[b], digests=(ff.digest(a), ff.digest(b)))
+    return out
+
+
+def lift_scene_lines(rec, features: Path, pair_matches: dict, config: LiftConfig | None = None):
+    """3D line tracks of a model from the cached features and validated line matches."""
+    with FeatureFile(features) as ff:
+        lines = {im.name: ff.read(im.name).lines for im in rec.images.values() if im.name in ff.entries}
     views, names = views_from_reconstruction(rec, lines)
     idx = {n: i for i, n in enumerate(names)}
-    lm = {}
-    for a, b in pairs:
-        if a in idx and b in idx:
-            lm[idx[a], idx[b]] = read_matches(matches, a, b)["line_matches"]
+    lm = {(idx[a], idx[b]): m.line_matches for (a, b), m in pair_matches.items() if a in idx and b in idx}
     obs = {}
     by_name = {im.name: im for im in rec.images.values()}
     for k, n in enumerate(names):
-        pts = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in by_name[n].points2D if p.has_point3D()]
+        im = by_name[n]
+        pts = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in im.points2D if p.has_point3D()]
         if pts:
-            obs[k] = (np.array([a for a, _ in pts]), np.array([b for _, b in pts]))
+            xy = undistort(rec.cameras[im.camera_id], np.array([a for a, _ in pts]))
+            obs[k] = (xy, np.array([b for _, b in pts]))
     tracks = lift_lines(views, lm, config, point_obs=obs)
     return tracks, views, names
 
 
-def export_map(rec, tracks, views, names, output: Path) -> dict:
-    """lines.h5, lines.obj, lines.ply, points.ply and top_view.png in ``output``."""
-    segs = np.array([t.segment for t in tracks]).reshape(-1, 2, 3)
-    pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
-    cols = np.array([p.color for p in rec.points3D.values()]).reshape(-1, 3)
-    centers = np.array([v.center for v in views]).reshape(-1, 3)
-    up = -np.mean([v.R[1] for v in views], axis=0) if views else None  # image y points down
-    return {
-        "lines_h5": write_tracks(output / "lines.h5", tracks, names),
-        "lines_obj": write_obj(output / "lines.obj", segs),
-        "lines_ply": write_ply_lines(output / "lines.ply", segs),
-        "points_ply": write_ply_points(output / "points.ply", pts, cols),
-        "top_view": top_view_png(output / "top_view.png", pts, segs, centers, up=up),
-    }
-
-
-def verify_and_write(
-    rec,
-    db,
-    features: Path,
-    matches: Path,
-    pairs: list[tuple[str, str]],
-    max_error: float = 4.0,
-) -> list[str]:
+def verify_and_write(rec, db, features: Path, pair_matches: dict, max_error: float = 4.0) -> list[str]:
     """Keep the point matches consistent with the known poses (Sampson error <= max_error
-    px) and write matches + two-view geometries; returns the images left without any."""
+    px, on undistorted keypoints) and write keypoints, matches and two-view geometries;
+    returns the images left without any verified match."""
     by_name = {im.name: im for im in rec.images.values()}
-    with h5py.File(features, "r") as fh:
-        kp = {n: read_features_from(fh, n).keypoints for n in by_name}
+    with FeatureFile(features) as ff:
+        kp = {n: ff.read(n).keypoints for n in by_name}
+    und = {n: undistort(rec.cameras[by_name[n].camera_id], kp[n]) for n in by_name}
     for name, im in by_name.items():
         db.write_keypoints(im.image_id, kp[name].astype(np.float32))
     counts = dict.fromkeys(by_name, 0)
-    for a, b in tqdm(pairs, desc="verify", unit="pair"):
-        m = read_matches(matches, a, b)["point_matches"].astype(np.int64)
-        if len(m) == 0:
+    for (a, b), m in tqdm(pair_matches.items(), desc="verify", unit="pair"):
+        pm = m.point_matches.astype(np.int64)
+        if len(pm) == 0:
             continue
         ia, ib = by_name[a], by_name[b]
         F = fundamental_from_poses(rec, ia, ib)
-        ok = sampson_error(F, kp[a][m[:, 0]], kp[b][m[:, 1]]) <= max_error
-        write_two_view(db, ia.image_id, ib.image_id, m, ok)
+        ok = sampson_error(F, und[a][pm[:, 0]], und[b][pm[:, 1]]) <= max_error
+        write_two_view(db, ia.image_id, ib.image_id, pm, ok)
         counts[a] += int(ok.sum())
         counts[b] += int(ok.sum())
     return sorted(n for n, c in counts.items() if c == 0)
+
+
+def write_map_identity(output: Path, rec, features: Path, lines_identity: dict | None) -> Path:
+    """``map.json``: which features (digests), model and lines make this map."""
+    with FeatureFile(features) as ff:
+        feats = {im.name: ff.digest(im.name) for im in rec.images.values()}
+        fid = ff.identity_digest
+    record = {
+        "plloc_map": 1,
+        "features_identity": fid,
+        "features": dict(sorted(feats.items())),
+        "model": model_digest(rec),
+        "lines": None if lines_identity is None else digest(lines_identity),
+    }
+    tmp = output / "map.json.tmp"
+    tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
+    os.replace(tmp, output / "map.json")
+    return output / "map.json"
 
 
 def triangulate_scene(
@@ -138,69 +186,78 @@ def triangulate_scene(
     reference: str | Path,
     output: str | Path,
     model: Extractor | None = None,
-    num_neighbors: int = 10,
-    max_angle: float = 90.0,
-    max_error: float = 4.0,
-    max_reproj_error: float = 4.0,
-    min_angle: float = 1.5,
+    config: TriangulationConfig | None = None,
     match_config: match.MatchConfig | None = None,
-    lines: bool = True,
     lift_config: LiftConfig | None = None,
-    guided: bool = False,
     depth=None,
+    overwrite: bool = False,
+    image_names: list[str] | None = None,
+    **options,
 ) -> TriangulationResult:
     """Triangulate the points of ``images`` with the cameras and poses of ``reference``.
 
     Args:
         images: folder the reference model's image names are relative to.
         reference: COLMAP model folder (text or binary), poses ``cam_from_world``.
-        output: working folder (caches and ``model/``).
+        output: working folder (caches, ``model/``, lines, exports, ``map.json``).
         model: extractor (default: the embedded model, 2048 keypoints).
-        num_neighbors, max_angle: pairs from the known poses (``plloc.pairs.pose_pairs``).
-        max_error: Sampson error (px) of the pose-based verification.
-        max_reproj_error, min_angle: COLMAP triangulation filters (px, degrees).
-        lines: also lift 3D lines (``lines3d.lift_lines``) and export them.
-        guided: pose-guided point matching: with the known poses, points are matched
-            (mutual NN) only among candidates within ``max_error`` px Sampson distance
-            (``MatchConfig.epipolar_threshold``). More 3D points (fountain-P11: 1.3x)
-            but also more wrong 2-view points (synthetic scene: accuracy@2cm 96.9 % ->
-            89.2 %; README, *Benchmarks*), so it is off by default. Lines stay unguided unless
-            ``match_config.guided`` is set (fewer 3D line tracks, 3x slower there).
+        config: ``TriangulationConfig`` (or its fields as keyword ``options``). Pose-guided
+            matching (``guided``) gives more 3D points (fountain-P11: 1.3x) but also more
+            wrong 2-view points (synthetic scene: accuracy@2cm 96.9 % -> 89.2 %; README,
+            *Benchmarks*), so it is off by default.
+        match_config, lift_config: matcher and line-lifting options.
         depth: optional ``name -> H x W depth (m) or None`` of depth maps registered to
             the images: points are moved onto the measured depth before line lifting
             (``plloc.mapping.depth.correct_points_with_depth``).
+        overwrite: recompute the cached features and matches.
+        image_names: map only these images of the reference model.
     """
+    conf = config or TriangulationConfig.from_dict(options)
+    if config is not None and options:
+        conf = replace(config, **options)
     images, output = Path(images), Path(output)
     output.mkdir(parents=True, exist_ok=True)
     rec = read_reference(reference)
+    if image_names is not None:
+        rec = subset_model(rec, image_names, reference)
     names = check_image_names(rec, images)
     model = model or load_model(max_keypoints=2048)
-    feats = extract.run(model, images, output / "features.h5", names=names)
+    feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
+    with FeatureFile(feats) as ff:
+        unreadable = sorted(set(names) - set(ff.entries))
+    if unreadable:
+        raise ValueError(
+            f"{len(unreadable)} image(s) of the model could not be read: {unreadable[:5]}. "
+            "Fix or remove them (see the warnings above)."
+        )
     poses = {im.name: pose_matrix(im) for im in rec.images.values()}
-    pairs = pose_pairs(poses, num_neighbors=num_neighbors, max_angle=max_angle)
+    pairs = pose_pairs(poses, num_neighbors=conf.num_neighbors, max_angle=conf.max_angle)
     write_pairs(output / "pairs.txt", pairs)
     match_config = match_config or match.MatchConfig()
-    if guided and match_config.epipolar_threshold is None:
-        match_config = replace(match_config, epipolar_threshold=max_error)
+    if conf.guided and match_config.epipolar_threshold is None:
+        match_config = replace(match_config, epipolar_threshold=conf.max_error)
     by_name = {im.name: im for im in rec.images.values()}
     matches = match.run(
         feats,
         pairs,
         output / "matches.h5",
         match_config,
+        overwrite=overwrite,
         fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
     )
+    pair_matches = read_pair_matches(by_name, feats, matches, pairs)  # validated before any write
+    (output / "map.json").unlink(missing_ok=True)  # the map is inconsistent until rewritten
     db_path = output / "database.db"
     db = create_database(db_path, rec)
     try:
-        unmatched = verify_and_write(rec, db, feats, matches, pairs, max_error)
+        unmatched = verify_and_write(rec, db, feats, pair_matches, conf.max_error)
     finally:
         db.close()
     if unmatched:
         logger.warning("%d image(s) have no verified matches: %s", len(unmatched), unmatched[:5])
     tmp = output / "model.partial"
     shutil.rmtree(tmp, ignore_errors=True)
-    tri = triangulate(rec, db_path, images, tmp, max_reproj_error, min_angle)
+    tri = triangulate(rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle)
     if depth is not None:
         stats = correct_points_with_depth(tri, depth)
         logger.info("Depth correction: %s", stats)
@@ -210,8 +267,16 @@ def triangulate_scene(
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
     result = TriangulationResult(tri, final, feats, matches, pairs, unmatched)
-    if lines:
-        tracks, views, vnames = lift_scene_lines(tri, feats, matches, pairs, lift_config)
+    lines_identity = None
+    for stale in ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png"):
+        (output / stale).unlink(missing_ok=True)
+    if conf.lines:
+        lift = lift_config or LiftConfig()
+        tracks, views, vnames = lift_scene_lines(tri, feats, pair_matches, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
-        result.outputs = export_map(tri, tracks, views, vnames, output)
+        lines_identity = {"stage": "lines", "model": model_digest(tri), "lift": asdict(lift)}
+        result.outputs = export_map(tri, tracks, views, vnames, output, lines_identity)
+    else:
+        result.outputs = export_map(tri, [], [], [], output, None)
+    result.outputs["map"] = write_map_identity(output, tri, feats, lines_identity)
     return result

@@ -108,18 +108,35 @@ def embedded_weights() -> Path:
     return path
 
 
-def load_network(weights: str | Path | None) -> tuple[UPAL, str, dict]:
-    """Load a network. Returns (network, checkpoint kind, stored config)."""
+def state_dict_digest(net: torch.nn.Module) -> str:
+    """sha256 over a network's parameters and buffers (names, dtypes, shapes, bytes)."""
+    h = hashlib.sha256()
+    for k, v in sorted(net.state_dict().items()):
+        t = v.detach().cpu().contiguous()
+        h.update(f"{k}{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def load_network(weights: str | Path | None, with_sha256: bool = False):
+    """Load a network. Returns (network, checkpoint kind, stored config), plus the sha256
+    of the weights file with ``with_sha256``."""
     path = embedded_weights() if weights is None else Path(weights)
     if not path.is_file():
         raise FileNotFoundError(f"Weights file not found: {path}.")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for bad files
+        first = str(e).strip().splitlines()[-1] if str(e).strip() else ""
+        if "weights_only" in str(e) or "Unsupported global" in str(e):
+            first = "it holds Python objects, not only tensors (plloc loads weights safely and refuses it)"
         raise ValueError(
-            f"Cannot read checkpoint {path}: {type(e).__name__}: {str(e)[:200]}. "
-            "Is it a PyTorch checkpoint (plloc, upal.tar or ALIKED .pth)?"
+            f"Cannot read checkpoint {path}: {type(e).__name__}: {first[:160]}. "
+            "Pass a plloc checkpoint, the official upal.tar or an ALIKED .pth."
         ) from None
     sd, kind = _to_state_dict(ckpt)
     config = ckpt.get("config", {}) if kind == "plloc" else {}
-    return build_from_state_dict(sd, source=str(path)), kind, config
+    net = build_from_state_dict(sd, source=str(path))
+    if with_sha256:
+        return net, kind, config, sha256(path)
+    return net, kind, config

@@ -17,8 +17,12 @@ class HomographyParams:
     """How far a random homography may move the corners of a source patch.
 
     patch_ratio: side of the source patch as a fraction of the image's (before scaling).
-    scale_std: std of the log-normal-ish scale factor (N(1, scale_std), clipped).
+    scale_std: std of the scale factor (N(1, scale_std), clipped to [0.6, 1.4]), used
+        when ``scale_range`` is None.
+    scale_range: (lo, hi): the scale factor is log-uniform in [lo, hi] instead.
     max_rotation: rotation amplitude in radians (uniform in [-max, max]).
+    full_rotation_prob: probability of drawing the rotation uniformly in [-pi, pi]
+        instead (upside-down and 90 deg views).
     perspective: corner displacement amplitude as a fraction of the patch side.
     """
 
@@ -26,6 +30,8 @@ class HomographyParams:
     scale_std: float = 0.1
     max_rotation: float = 1.57
     perspective: float = 0.2
+    scale_range: tuple[float, float] | None = None
+    full_rotation_prob: float = 0.0
 
 
 def sample_quad(
@@ -39,8 +45,14 @@ def sample_quad(
         side = params.patch_ratio * shrink
         unit = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * side
         unit = unit + rng.uniform(-1, 1, (4, 2)) * params.perspective * side * 0.5
-        scale = float(np.clip(rng.normal(1.0, params.scale_std), 0.6, 1.4))
-        ang = rng.uniform(-params.max_rotation, params.max_rotation) * shrink
+        if params.scale_range is None:
+            scale = float(np.clip(rng.normal(1.0, params.scale_std), 0.6, 1.4))
+        else:
+            lo, hi = np.log(params.scale_range)
+            scale = float(np.exp(rng.uniform(lo, hi)))
+        full = params.full_rotation_prob > 0 and rng.random() < params.full_rotation_prob
+        amp = np.pi if full else params.max_rotation
+        ang = rng.uniform(-amp, amp) * shrink
         rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
         pts = unit @ rot.T * scale * np.array([w, h]) / max(w, h) * min(w, h)
         # translate to a random position keeping the quad inside [0, w-1] x [0, h-1]

@@ -9,10 +9,13 @@ float field in pixels, NaN where no warp saw the pixel. Cached once in HDF5 (flo
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import cv2
@@ -24,6 +27,8 @@ from ..geometry import warp_points
 from ..image import read_image, to_grey_uint8
 from ..lines import detect_lines
 from .homography import HomographyParams, random_homography
+
+logger = logging.getLogger(__name__)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -100,12 +105,33 @@ def load_training_image(path: Path, max_side: int) -> np.ndarray:
     return img
 
 
+def _seed(name: str) -> int:
+    """A per-image seed from the image's name (not its position in a listing)."""
+    return int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "little")
+
+
+def entry_identity(name: str, path: Path, conf: PseudoGTConfig) -> str:
+    """What a cached field is a function of: the image's bytes, its name (the seed) and
+    the pseudo-GT options; a stored field is reused only when this matches."""
+    from ..models.weights import sha256
+
+    key = json.dumps(
+        {"name": name, "image_sha256": sha256(Path(path)), "config": asdict(conf)}, sort_keys=True
+    )
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def cache_identities(images: dict[str, Path], conf: PseudoGTConfig) -> dict[str, str]:
+    """name -> ``entry_identity`` of every image (what ``read_arrays`` checks entries against)."""
+    return {n: entry_identity(n, p, conf) for n, p in images.items()}
+
+
 def _one(args) -> tuple[str, np.ndarray]:
-    name, path, conf, index = args
+    name, path, conf = args
     import warnings
 
     warnings.filterwarnings("ignore")
-    rng = np.random.default_rng([conf.seed, index])
+    rng = np.random.default_rng([conf.seed, _seed(name)])
     grey = to_grey_uint8(load_training_image(Path(path), conf.max_side))
     return name, homographic_df(grey, conf, rng)
 
@@ -116,25 +142,36 @@ def build_cache(
     """Compute the pseudo-GT DF of every image into ``cache`` (HDF5, float16).
 
     Resumable: results go to ``<cache>.partial`` and the file is renamed when complete;
-    a rerun skips the images already in the partial file.
+    a rerun skips the images already in the partial file. Entries are identified by
+    content (``entry_identity``: image bytes, name, options): an entry computed from
+    another image file or with other options is recomputed, never reused.
     """
     from ..io import append_array, array_names
 
     cache = Path(cache)
-    if cache.is_file() and set(images) <= set(array_names(cache)):
-        return cache
+    want = cache_identities(images, conf)
+    if cache.is_file():
+        stored = array_names(cache)
+        if all(stored.get(n) == i for n, i in want.items()):
+            return cache
     partial = cache.with_name(cache.name + ".partial")
     if cache.is_file() and not partial.exists():
-        os.replace(cache, partial)  # a cache missing images: extend it
-    done = set(array_names(partial)) if partial.is_file() else set()
-    todo = [(n, str(p), conf, i) for i, (n, p) in enumerate(sorted(images.items())) if n not in done]
+        os.replace(cache, partial)  # a cache missing (or with stale) images: extend it
+    stored = array_names(partial) if partial.is_file() else {}
+    done = {n for n, i in want.items() if stored.get(n) == i}
+    if stored and len(done) < len(set(stored) & set(want)):
+        logger.info(
+            "Recomputing %d cached field(s) whose image or options changed.",
+            len(set(stored) & set(want)) - len(done),
+        )
+    todo = [(n, str(p), conf) for n, p in sorted(images.items()) if n not in done]
     workers = workers or min(2, os.cpu_count() or 1)
     bar = tqdm(total=len(images), initial=len(images) - len(todo), desc="pseudo-GT DF", unit="img")
     if todo:
         # spawn, not fork: the parent may already run numba/torch thread pools
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             for name, df in pool.map(_one, todo, chunksize=4):
-                append_array(partial, name, df.astype(np.float16), attrs={"num_warps": conf.num_warps})
+                append_array(partial, name, df.astype(np.float16), attrs={"identity": want[name]})
                 bar.update()
     bar.close()
     os.replace(partial, cache)

@@ -8,6 +8,11 @@ Losses (upal-spec section A):
 * descriptors: L1 (summed over the 128 dims, mean over points) against the descriptor
   teacher's SDDH descriptors at the student's top-k keypoints (detached).
 
+Beyond the paper (off unless their weights are set): a cross-view InfoNCE term on the
+descriptors (``w_desc_nce``) and ALIKED's keypoint reprojection term (``w_reproj``: the
+soft-argmax keypoints of one warp, mapped into the other, should land on that warp's
+keypoints), both on batches of warp pairs.
+
 Runs on CPU (bf16 autocast) or CUDA; resumes from ``<out>/last.pt``; evaluates on held-out
 images (synthetic homography pairs, never the evaluation scenes) every ``eval_every`` steps.
 """
@@ -44,6 +49,7 @@ class TrainConfig:
 
     images: list[str] = field(default_factory=lambda: ["../shared/data/train"])
     holdout: list[str] = field(default_factory=lambda: ["bsds500/test/1"])  # name substrings
+    exclude: list[str] = field(default_factory=list)  # name substrings left out entirely
     desc_teacher: str = "../shared/data/teachers/aliked-n32.pth"
     heat_teachers: list[str] = field(
         default_factory=lambda: [
@@ -72,14 +78,20 @@ class TrainConfig:
     # between the student's descriptors at its keypoints and at their GT projections
     w_desc_nce: float = 0.0
     desc_nce_temperature: float = 0.05
+    # keypoint reprojection (ALIKED): mutual nearest keypoints within reproj_max_dist px
+    w_reproj: float = 0.0
+    reproj_max_dist: float = 3.0
     desc_keypoints: int = 1000
     nms_radius: int = 2
     max_rotation: float = 0.8
+    full_rotation_prob: float = 0.0
     perspective: float = 0.2
     patch_ratio: float = 0.8
     scale_std: float = 0.15
+    scale_range: list[float] | None = None  # log-uniform scale factor instead of scale_std
     eval_every: int = 100
     ckpt_every: int = 50
+    keep_every: int = 0  # also keep a copy of the weights every this many steps (selection)
     seed: int = 0
     device: str = "auto"
     precision: str = "auto"  # auto: bf16 autocast where supported, fp32 otherwise
@@ -159,6 +171,29 @@ def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float) -> torch.Tens
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
 
 
+def reprojection_loss(
+    k0: torch.Tensor, k1: torch.Tensor, H: torch.Tensor, max_dist: float
+) -> torch.Tensor | None:
+    """Mean distance (px) between mutually nearest keypoints of two warps after mapping
+    each set into the other with H (crop 0 -> crop 1) and H^-1, over pairs closer than
+    ``max_dist``; gradients flow into both soft-argmax positions. None when no pair is
+    close enough."""
+    if len(k0) == 0 or len(k1) == 0:
+        return None
+    p01 = warp_torch(H, k0)
+    p10 = warp_torch(torch.linalg.inv(H), k1)
+    d = torch.cdist(p01.detach(), k1.detach())
+    nn01, nn10 = d.argmin(1), d.argmin(0)
+    i = torch.arange(len(k0), device=k0.device)
+    mutual = (nn10[nn01] == i) & (d[i, nn01] < max_dist)
+    if not mutual.any():
+        return None
+    i, j = i[mutual], nn01[mutual]
+    e01 = (p01[i] - k1[j]).norm(dim=1)
+    e10 = (p10[j] - k0[i]).norm(dim=1)
+    return 0.5 * (e01.mean() + e10.mean())
+
+
 def _load_teacher(path: str, device: torch.device) -> UPAL:
     net, _, _ = load_network(path)
     net = net.to(device).eval()
@@ -177,7 +212,7 @@ class Trainer:
     def __init__(self, conf: TrainConfig):
         from ..io import read_arrays
         from .data import TrainSet, find_images
-        from .pseudo_gt import PseudoGTConfig, build_cache, load_training_image
+        from .pseudo_gt import PseudoGTConfig, build_cache, cache_identities, load_training_image
 
         self.conf = conf
         if conf.threads:
@@ -185,10 +220,10 @@ class Trainer:
         self.device = _device(conf.device)
         self.out = Path(conf.out)
         self.out.mkdir(parents=True, exist_ok=True)
-        paths = find_images(conf.images)
+        paths = find_images(conf.images, exclude=conf.exclude)
         pconf = PseudoGTConfig(num_warps=conf.df_warps, max_side=conf.df_max_side, seed=conf.seed)
         build_cache(paths, conf.df_cache, pconf)
-        fields_ = read_arrays(conf.df_cache)
+        fields_ = read_arrays(conf.df_cache, cache_identities(paths, pconf))
         imgs = {n: load_training_image(p, conf.df_max_side) for n, p in paths.items()}
         hold = {n for n in imgs if any(h in n for h in conf.holdout)}
         if not hold or len(hold) == len(imgs):
@@ -197,7 +232,18 @@ class Trainer:
             )
         self.train_set = TrainSet({n: v for n, v in imgs.items() if n not in hold}, fields_)
         self.holdout = TrainSet({n: v for n, v in imgs.items() if n in hold}, fields_)
-        self.params = HomographyParams(conf.patch_ratio, conf.scale_std, conf.max_rotation, conf.perspective)
+        self.params = HomographyParams(
+            conf.patch_ratio,
+            conf.scale_std,
+            conf.max_rotation,
+            conf.perspective,
+            scale_range=None if conf.scale_range is None else tuple(conf.scale_range),
+            full_rotation_prob=conf.full_rotation_prob,
+        )
+        # the trainer's held-out check keeps the mild warps of the first runs (comparable curves)
+        self.eval_params = HomographyParams(
+            conf.patch_ratio, conf.scale_std, conf.max_rotation, conf.perspective
+        )
 
         self.desc_teacher = _load_teacher(conf.desc_teacher, self.device)
         self.heat_teachers = [
@@ -275,9 +321,14 @@ class Trainer:
         target, tfn = self._teacher_targets(image)
         with _autocast(self.device, conf.precision):
             out = self.net.forward_dense(image)
-            descs, tdescs, keypoints = [], [], []
+            descs, tdescs, keypoints, soft = [], [], [], []
             for b in range(image.shape[0]):
-                kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
+                if conf.w_reproj > 0:  # soft-argmax positions keep their gradient
+                    kp_soft, _, _ = dkd(out.heatmap[b].float(), conf.desc_keypoints, conf.nms_radius)
+                    soft.append(kp_soft)
+                    kpts = kp_soft.detach()
+                else:
+                    kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
                 keypoints.append(kpts.detach().float())
                 descs.append(self.net.descriptor_branch(out.features[b], kpts))
                 with torch.no_grad():
@@ -304,6 +355,17 @@ class Trainer:
                 n = torch.stack(nce).mean()
                 out_losses["total"] = out_losses["total"] + conf.w_desc_nce * n
                 out_losses["desc_nce"] = n
+        if conf.w_reproj > 0 and "H" in batch:
+            terms = []
+            for k in range(0, image.shape[0] - 1, 2):
+                H = batch["H"][k // 2].to(torch.float32)
+                r = reprojection_loss(soft[k], soft[k + 1], H, conf.reproj_max_dist)
+                if r is not None:
+                    terms.append(r)
+            if terms:
+                rp = torch.stack(terms).mean()
+                out_losses["total"] = out_losses["total"] + conf.w_reproj * rp
+                out_losses["reproj"] = rp
         return out_losses
 
     # ---- evaluation -------------------------------------------------------------------
@@ -317,8 +379,8 @@ class Trainer:
         mma, dfs = [], []
         for name in self.holdout.names:
             img, df = self.holdout.images[name], self.holdout.fields[name].astype(np.float32)
-            x0, df0, v0, H = warp_sample(img, df, rng, self.conf.crop, self.params, augment=False)
-            x1, _, _, H1 = warp_sample(img, df, rng, self.conf.crop, self.params, augment=False)
+            x0, df0, v0, H = warp_sample(img, df, rng, self.conf.crop, self.eval_params, augment=False)
+            x1, _, _, H1 = warp_sample(img, df, rng, self.conf.crop, self.eval_params, augment=False)
             H01 = H1 @ np.linalg.inv(H)
             ims = torch.from_numpy(np.stack([x0, x1])).permute(0, 3, 1, 2).to(self.device)
             with _autocast(self.device, self.conf.precision):
@@ -383,6 +445,15 @@ class Trainer:
             bar.update()
             if self.step % conf.ckpt_every == 0 or self.step == conf.steps:
                 self.save()
+            if conf.keep_every and self.step % conf.keep_every == 0:
+                _save(
+                    self.out / f"step_{self.step:06d}.pt",
+                    {
+                        "plloc_checkpoint": CHECKPOINT_VERSION,
+                        "model": self.net.state_dict(),
+                        "config": {"train": asdict(self.conf), "step": self.step},
+                    },
+                )
             if self.step % conf.eval_every == 0 or self.step == conf.steps:
                 ev = self.evaluate()
                 _append_csv(

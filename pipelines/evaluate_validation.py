@@ -1,0 +1,235 @@
+"""Model selection on validation data only: castle-P19 (real, GT cameras) and synthetic
+warps of held-out training images over the full range of rotation, scale and perspective.
+
+    python pipelines/evaluate_validation.py [--weights A.pt B.pt ...] [--no-reference]
+        [--resize 1024] [--max-keypoints 2048] [--gaps 1 2 3 4] [--rootsift]
+
+Nothing here is a reported test figure: checkpoints, detection and matching defaults are
+chosen with it, and boat / graf / fountain stay for ``evaluate_features.py`` and the
+benchmarks. ``train/castle-P30`` shows the same courtyard as castle-P19: models selected
+here must be trained without it (``exclude`` in the training config).
+
+castle-P19: every pair (i, i + g) of the 19 views for each index gap g (increasing
+baseline); mutual-NN matches of the model at ``--resize`` px, in full-resolution pixels:
+* epipolar precision: share of matches with Sampson distance < 1 / 3 px under the GT
+  cameras;
+* relative-pose AUC at 5 / 10 / 20 deg of max(rotation error, translation-direction
+  error), PoseLib's essential-matrix LO-RANSAC (1 px) with the GT intrinsics;
+* keypoint error: median Sampson distance of the matches under 3 px (how precisely
+  keypoints are placed).
+Synthetic: each held-out image of the training config (never trained on) is warped by
+homographies with in-plane rotations 0-180 deg, scales 0.5-2x and random perspective;
+mutual-NN MMA@3 px, homography AUC at 1 / 3 / 5 px (corner error) and the median error of
+the correct matches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+import plloc
+from plloc.evaluation import corner_error, estimate_homography, point_errors, pose_auc
+from plloc.geometry import sampson_error, shift_homography
+from plloc.mapping.colmap import fundamental_from_poses, pose_matrix
+from plloc.matching import match_points
+from plloc.train.data import find_images
+from plloc.train.trainer import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+CASTLE = SHARED / "validation" / "castle-P19"
+ROTATIONS = (0, 45, 90, 135, 180)
+SCALES = (0.5, 1.0, 2.0)
+
+
+def relative_pose_error(R: np.ndarray, t: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:
+    """max(rotation angle, angle between translation directions), degrees."""
+    cos_r = np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1, 1)
+    cos_t = np.clip(abs(t @ t_gt) / max(np.linalg.norm(t) * np.linalg.norm(t_gt), 1e-12), -1, 1)
+    return float(max(np.degrees(np.arccos(cos_r)), np.degrees(np.arccos(cos_t))))
+
+
+def castle_pairs(rec: pycolmap.Reconstruction, gaps: list[int]) -> list[tuple[int, str, str]]:
+    names = sorted(im.name for im in rec.images.values())
+    return [(g, names[i], names[i + g]) for g in gaps for i in range(len(names) - g)]
+
+
+def castle_metrics(feats: dict, rec: pycolmap.Reconstruction, pairs) -> dict:
+    import poselib
+
+    by_name = {im.name: im for im in rec.images.values()}
+    out = {}
+    for g, a, b in pairs:
+        fa, fb = feats[a], feats[b]
+        ia, ib = by_name[a], by_name[b]
+        m, _ = match_points(fa.descriptors, fb.descriptors)
+        F = fundamental_from_poses(rec, ia, ib)
+        x0, x1 = fa.keypoints[m[:, 0]], fb.keypoints[m[:, 1]]
+        err = sampson_error(F, x0, x1) if len(m) else np.zeros(0)
+        P0, P1 = pose_matrix(ia), pose_matrix(ib)
+        R_gt = P1[:, :3] @ P0[:, :3].T
+        t_gt = P1[:, 3] - R_gt @ P0[:, 3]
+        perr = 180.0
+        if len(m) >= 5:
+            cams = [_camera(rec.cameras[im.camera_id]) for im in (ia, ib)]
+            pose, _ = poselib.estimate_relative_pose(
+                x0.astype(np.float64), x1.astype(np.float64), cams[0], cams[1], {"max_epipolar_error": 1.0}
+            )
+            perr = relative_pose_error(np.asarray(pose.R), np.asarray(pose.t), R_gt, t_gt)
+        row = out.setdefault(g, {"n": [], "p1": [], "p3": [], "kerr": [], "pose": []})
+        row["n"].append(len(m))
+        row["p1"].append(float((err < 1).mean()) if len(err) else 0.0)
+        row["p3"].append(float((err < 3).mean()) if len(err) else 0.0)
+        row["kerr"].extend(err[err < 3].tolist())
+        row["pose"].append(perr)
+    return out
+
+
+def _camera(cam: pycolmap.Camera) -> dict:
+    return {
+        "model": cam.model.name,
+        "width": cam.width,
+        "height": cam.height,
+        "params": list(map(float, cam.params)),
+    }
+
+
+def _warp_matrix(w: int, h: int, angle: float, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Rotation by ``angle`` deg and scaling about the image centre, plus a random
+    perspective jitter (integer-centre pixels, as cv2.warpPerspective uses)."""
+    c = np.array([[1, 0, (w - 1) / 2], [0, 1, (h - 1) / 2], [0, 0, 1]])
+    a = np.radians(angle)
+    A = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    S = np.diag([scale, scale, 1.0])
+    P = np.eye(3)
+    P[2, :2] = rng.uniform(-0.25, 0.25, 2) / max(w, h)
+    return c @ A @ S @ P @ np.linalg.inv(c)
+
+
+def synthetic_pairs(conf: TrainConfig, seed: int = 11) -> list[tuple]:
+    names = find_images(conf.images, exclude=conf.exclude)
+    hold = sorted(n for n in names if any(h in n for h in conf.holdout))
+    if not hold:
+        raise SystemExit(f"The config's holdout {conf.holdout} selects no image.")
+    rng = np.random.default_rng(seed)
+    pairs = []
+    for name in hold:
+        img = cv2.cvtColor(cv2.imread(str(names[name])), cv2.COLOR_BGR2RGB)
+        img = cv2.resize(img, None, fx=1.6, fy=1.6, interpolation=cv2.INTER_CUBIC)  # BSDS is 481 px
+        h, w = img.shape[:2]
+        for angle in ROTATIONS:
+            for scale in SCALES:
+                H = _warp_matrix(w, h, angle, scale, rng)
+                warped = cv2.warpPerspective(img, H, (w, h), flags=cv2.INTER_LINEAR)
+                pairs.append((angle, scale, img, warped, shift_homography(H, 0.5)))  # -> COLMAP pixels
+    return pairs
+
+
+def synthetic_metrics(model, pairs) -> dict:
+    out = {}
+    cache: dict[int, object] = {}
+    for angle, scale, i0, i1, H in pairs:
+        key = id(i0)
+        if key not in cache:
+            cache = {key: model.extract(i0)}
+        f0, f1 = cache[key], model.extract(i1)
+        m, _ = match_points(f0.descriptors, f1.descriptors)
+        err = point_errors(f0.keypoints, f1.keypoints, m, H)
+        inside = _visible(f0.keypoints[m[:, 0]], H, f1.image_size) if len(m) else np.zeros(0, bool)
+        herr = corner_error(estimate_homography(f0.keypoints, f1.keypoints, m), H, f0.image_size)
+        for k in ("all", f"rot {angle}", f"scale {scale:g}"):
+            row = out.setdefault(k, {"mma": [], "herr": [], "kerr": []})
+            row["mma"].append(float((err[inside] <= 3).mean()) if inside.any() else 0.0)
+            row["herr"].append(herr)
+            row["kerr"].extend(err[err <= 3].tolist())
+    return out
+
+
+def _visible(pts: np.ndarray, H: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    from plloc.geometry import warp_points
+
+    q = warp_points(H, pts)
+    return (q[:, 0] >= 0) & (q[:, 0] <= size[0]) & (q[:, 1] >= 0) & (q[:, 1] <= size[1])
+
+
+def summarise_castle(res: dict) -> dict:
+    allv = {k: sum((r[k] for r in res.values()), []) for k in ("n", "p1", "p3", "kerr", "pose")}
+    rows = {f"gap {g}": r for g, r in sorted(res.items())} | {"all": allv}
+    return {
+        k: {
+            "matches": float(np.mean(r["n"])),
+            "prec@1": float(np.mean(r["p1"])),
+            "prec@3": float(np.mean(r["p3"])),
+            "kerr": float(np.median(r["kerr"])) if r["kerr"] else float("nan"),
+            "auc": pose_auc(r["pose"], [5, 10, 20]),
+        }
+        for k, r in rows.items()
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--weights", nargs="*", default=["embedded"], help="models ('embedded' = default)")
+    ap.add_argument("--reference", default=str(SHARED / "teachers" / "aliked-n16.pth"))
+    ap.add_argument("--no-reference", action="store_true", help="skip ALIKED-n16")
+    ap.add_argument("--config", default=str(ROOT / "pipelines" / "train" / "cpu_v2.json"))
+    ap.add_argument("--resize", type=int, default=1024)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    ap.add_argument("--gaps", type=int, nargs="+", default=[1, 2, 3, 4])
+    ap.add_argument("--nms", type=int, default=None, help="DKD NMS radius of the models (not the reference)")
+    ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--no-castle", action="store_true")
+    args = ap.parse_args()
+    if not CASTLE.is_dir():
+        sys.exit(f"castle-P19 not found at {CASTLE} (../shared/data/validation).")
+
+    models = {w: (None if w == "embedded" else w) for w in args.weights}
+    if not args.no_reference:
+        models["ALIKED-n16"] = args.reference
+    rec = pycolmap.Reconstruction(str(CASTLE / "sparse_gt"))
+    pairs = castle_pairs(rec, args.gaps)
+    syn = [] if args.no_synthetic else synthetic_pairs(TrainConfig.from_file(args.config))
+    print(
+        f"castle-P19: {len(pairs)} pairs (gaps {args.gaps}) at {args.resize} px, "
+        f"{args.max_keypoints} keypoints; synthetic: {len(syn)} held-out pairs"
+    )
+    for label, weights in models.items():
+        t0 = time.perf_counter()
+        nms = None if label == "ALIKED-n16" else args.nms
+        model = plloc.load_model(weights, max_keypoints=args.max_keypoints, nms_radius=nms)
+        print(f"\n== {label}")
+        if not args.no_castle:
+            names = sorted({n for _, a, b in pairs for n in (a, b)})
+            feats = {}
+            for n in names:
+                img = cv2.cvtColor(cv2.imread(str(CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
+                feats[n] = model.extract(img, resize=args.resize)
+            s = summarise_castle(castle_metrics(feats, rec, pairs))
+            print(f"  castle {'':<8}{'MNN':>7}{'prec@1':>8}{'prec@3':>8}{'kp err':>8} | pose AUC@5/10/20")
+            for k, r in s.items():
+                print(
+                    f"  castle {k:<8}{r['matches']:>7.0f}{r['prec@1']:>8.3f}{r['prec@3']:>8.3f}"
+                    f"{r['kerr']:>8.3f} | " + " / ".join(f"{x:.3f}" for x in r["auc"])
+                )
+        if syn:
+            res = synthetic_metrics(model, syn)
+            print(f"  synth  {'':<10}{'MMA@3':>7}{'kp err':>8} | H AUC@1/3/5")
+            for k, r in res.items():
+                auc = pose_auc(r["herr"], [1, 3, 5])
+                kerr = float(np.median(r["kerr"])) if r["kerr"] else float("nan")
+                print(
+                    f"  synth  {k:<10}{np.mean(r['mma']):>7.3f}{kerr:>8.3f} | "
+                    + " / ".join(f"{x:.3f}" for x in auc)
+                )
+        print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
