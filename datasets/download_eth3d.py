@@ -23,10 +23,22 @@ BASE_URL = "https://www.eth3d.net/data"
 PARTS = ("dslr_undistorted", "dslr_scan_eval")
 
 
+def check_7z() -> None:
+    """The archives are 7z: say so before downloading gigabytes that cannot be unpacked."""
+    import shutil
+
+    if not (shutil.which("7z") or shutil.which("7za")):
+        raise SystemExit(
+            "ETH3D's archives are .7z and no 7z tool is on PATH: install p7zip first "
+            "(apt-get install p7zip-full, brew install p7zip), then rerun."
+        )
+
+
 def download(root: Path, scenes: list[str], base_url: str = BASE_URL, keep_archives: bool = False) -> None:
     unknown = sorted(set(scenes) - set(TRAINING_SCENES))
     if unknown:
         raise SystemExit(f"Unknown ETH3D training scene(s) {unknown}; choose from {TRAINING_SCENES}.")
+    check_7z()
     for scene in scenes:
         for part in PARTS:
             name = f"{scene}_{part}.7z"

@@ -30,11 +30,29 @@ def read_image(path: str | Path) -> np.ndarray:
             f"Cannot decode image {path}: the file is empty, truncated or not an image "
             f"OpenCV can read ({', '.join(IMAGE_EXTENSIONS)})."
         )
+    if _is_truncated(path):
+        # libjpeg / libpng decode a cut file into a partly grey image with only a warning
+        raise ValueError(f"Image {path} is truncated (the file ends before its end marker); replace it.")
     if img.ndim == 3:
         code = cv2.COLOR_BGRA2RGBA if img.shape[2] == 4 else cv2.COLOR_BGR2RGB
         if img.shape[2] in (3, 4):
             img = cv2.cvtColor(img, code)
     return img
+
+
+def _is_truncated(path: Path) -> bool:
+    """JPEG files end with the EOI marker (FF D9), PNG files with an IEND chunk; a file cut
+    short (an interrupted copy or download) lacks them."""
+    suffix = path.suffix.lower()
+    if suffix not in (".jpg", ".jpeg", ".png"):
+        return False
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(size - 4096, 0))
+        tail = f.read()
+    if suffix == ".png":
+        return b"IEND" not in tail[-64:]
+    return b"\xff\xd9" not in tail
 
 
 def _check_array(image: np.ndarray) -> np.ndarray:

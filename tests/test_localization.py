@@ -1,5 +1,7 @@
 """Localization: VLAD retrieval, the 7-Scenes pipeline on a synthetic scene, CLI paths."""
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -74,6 +76,41 @@ def test_localize_synthetic_7scenes(tmp_path):
         ln for ln in res.with_name("poses.txt.status").read_text().splitlines() if not ln.startswith("#")
     ]
     assert len(status) == 2 and all(" ok " in ln for ln in status)
+    # bad queries are reported as failed (with the reason) and do not stop the others:
+    # intrinsics for another image size, an unreadable image, a picture of another scene
+    import cv2
+
+    from plloc.sample import sample_image
+
+    qdir = tmp_path / "queries"
+    (qdir / "seq-02").mkdir(parents=True)
+    for n in names:
+        shutil.copy(root / "synth" / n, qdir / n)
+    (qdir / "broken.png").write_bytes(b"not a png")
+    cv2.imwrite(str(qdir / "elsewhere.png"), sample_image(640, 480, seed=3))
+    intr.write_text(
+        f"{names[0]} PINHOLE 640 480 525 525 320 240\n{names[1]} PINHOLE 1280 960 1050 1050 640 480\n"
+        "broken.png PINHOLE 640 480 525 525 320 240\nelsewhere.png PINHOLE 640 480 525 525 320 240\n"
+    )
+    proc = plloc_cli(
+        "localize", "--map", out / "map", "--queries", qdir, "--intrinsics", intr, "-o", res,
+        "--max-keypoints", 1024,
+    )  # fmt: skip
+    assert "1/4 queries localized" in proc.stdout
+    st = {
+        ln.split()[0]: ln for ln in res.with_name("poses.txt.status").read_text().splitlines() if ln[0] != "#"
+    }
+    assert " ok " in st[names[0]] and "1280 x 960 images but the image is 640 x 480" in st[names[1]]
+    assert "failed" in st["broken.png"] and "failed" in st["elsewhere.png"]
+    assert len(res.read_text().splitlines()) == 1
+    pairs = tmp_path / "retrieval.txt"
+    pairs.write_text(f"unknown.png {names[0]}\n")
+    proc = plloc_cli(
+        "localize", "--map", out / "map", "--queries", qdir, "--intrinsics", intr, "-o", res,
+        "--retrieval", pairs, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "have no intrinsics" in proc.stderr
+    intr.write_text("".join(f"{n} PINHOLE 640 480 525 525 320 240\n" for n in names))
     # queries through a smaller network input (--resize): same poses within a few cm
     proc = plloc_cli(
         "localize", "--map", out / "map", "--queries", root / "synth", "--intrinsics", intr,

@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from ..config import config_from_dict
 from ..evaluation import point_errors
+from ..io import digest
 from ..matching import match_points
 from ..models.upal import DF_RADIUS, UPAL, dkd
 from ..models.weights import load_network, sha256
@@ -61,6 +62,7 @@ class TrainConfig:
     df_warps: int = 32
     df_max_side: int = 640
     df_min: float = 0.1
+    df_seed: int = 0  # seed of the pseudo-GT warps (one cache serves every stage)
     out: str = "runs/upal"
     init: str | None = None  # start a fresh run from this checkpoint's weights (fine-tuning)
     steps: int = 2000
@@ -221,7 +223,7 @@ class Trainer:
         self.out = Path(conf.out)
         self.out.mkdir(parents=True, exist_ok=True)
         paths = find_images(conf.images, exclude=conf.exclude)
-        pconf = PseudoGTConfig(num_warps=conf.df_warps, max_side=conf.df_max_side, seed=conf.seed)
+        pconf = PseudoGTConfig(num_warps=conf.df_warps, max_side=conf.df_max_side, seed=conf.df_seed)
         build_cache(paths, conf.df_cache, pconf)
         fields_ = read_arrays(conf.df_cache, cache_identities(paths, pconf))
         imgs = {n: load_training_image(p, conf.df_max_side) for n, p in paths.items()}
@@ -255,6 +257,13 @@ class Trainer:
         self.opt = torch.optim.Adam(self.net.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
         self.step = 0
         self.rng = np.random.default_rng(conf.seed)
+        # what a resumed run must share with the run it continues (content, not names)
+        self.inputs = {
+            "init_sha256": sha256(Path(conf.init)) if conf.init and Path(conf.init).is_file() else None,
+            "desc_teacher_sha256": sha256(Path(conf.desc_teacher)),
+            "heat_teachers_sha256": [sha256(Path(p)) for p in conf.heat_teachers],
+            "images": digest(cache_identities(paths, pconf)),
+        }
         self._resume()
 
     # ---- checkpoints ----------------------------------------------------------------
@@ -262,7 +271,7 @@ class Trainer:
         return {
             "plloc_checkpoint": CHECKPOINT_VERSION,
             "model": self.net.state_dict(),
-            "config": {"train": asdict(self.conf), "step": self.step},
+            "config": {"train": asdict(self.conf), "step": self.step, "inputs": self.inputs},
             "train_state": {
                 "optimizer": self.opt.state_dict(),
                 "step": self.step,
@@ -284,6 +293,7 @@ class Trainer:
                 tqdm.write(f"Initialised the model from {self.conf.init}.")
             return
         ckpt = torch.load(last, map_location="cpu", weights_only=True)
+        self._check_resume(last, ckpt.get("config", {}))
         self.net.load_state_dict(ckpt["model"])
         st = ckpt["train_state"]
         self.opt.load_state_dict(st["optimizer"])
@@ -291,6 +301,24 @@ class Trainer:
         self.rng.bit_generator.state = json.loads(st["rng"])
         torch.set_rng_state(st["torch_rng"])
         tqdm.write(f"Resumed from {last} at step {self.step}.")
+
+    def _check_resume(self, last: Path, stored: dict) -> None:
+        """Refuse to continue a run that was started with other options or inputs."""
+        free = {"steps", "device", "threads", "eval_every", "ckpt_every", "keep_every", "out", "precision"}
+        defaults = asdict(TrainConfig())
+        old, new = stored.get("train", {}), asdict(self.conf)
+        diff = sorted(k for k in new if k not in free and old.get(k, defaults.get(k)) != new[k])
+        old_inputs = stored.get("inputs")
+        if old_inputs is None:
+            tqdm.write(f"{last} records no input identity (an older plloc); resuming on the config alone.")
+        else:
+            diff += sorted(k for k, v in self.inputs.items() if old_inputs.get(k) != v)
+        if diff:
+            raise ValueError(
+                f"{last} belongs to a run started with other options or inputs "
+                f"(differs in {', '.join(diff)}); choose another --out, or delete the run folder to "
+                "start over."
+            )
 
     def save(self) -> None:
         _save(self.out / "last.pt", self._state())
