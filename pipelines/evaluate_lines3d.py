@@ -77,7 +77,7 @@ def held_out_views(rec: pycolmap.Reconstruction, images: Path, names: list[str])
 def plloc_map(images: Path, rec, names, out: Path, model, lift: LiftConfig):
     """Build the map from ``names``; returns (segments, support camera centres, seconds)."""
     ref = out / "reference"
-    shutil.rmtree(out, ignore_errors=True)
+    shutil.rmtree(ref, ignore_errors=True)  # the map's cached features are reused only when still valid
     by_name = {im.name: im for im in rec.images.values()}
     cam = rec.cameras[by_name[names[0]].camera_id]
     camera = {"model": cam.model.name, "width": cam.width, "height": cam.height, "params": list(cam.params)}

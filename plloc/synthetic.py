@@ -306,6 +306,22 @@ def _write_png(path: Path, img: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
+def _distort(img: np.ndarray, K: np.ndarray, distortion) -> np.ndarray:
+    """The image an OPENCV camera (K, k1 k2 p1 p2) sees of a pinhole render with K."""
+    import pycolmap
+
+    h, w = img.shape[:2]
+    cam = pycolmap.Camera(
+        model="OPENCV", width=w, height=h, params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2], *distortion]
+    )
+    ys, xs = np.mgrid[0:h, 0:w]
+    pix = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64) + 0.5  # COLMAP pixel centres
+    n = np.asarray(cam.cam_from_img(pix)).reshape(-1, 2)
+    src = n @ K[:2, :2].T + K[:2, 2] - 0.5  # pinhole pixels, integer-centre (cv2.remap)
+    mx, my = (src[:, k].reshape(h, w).astype(np.float32) for k in (0, 1))
+    return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def write_7scenes(
     root: str | Path,
     seed: int = 0,
@@ -353,10 +369,15 @@ def write_eth3d(
     n_scan: int = 2_000_000,
     room: tuple[float, float, float] = (4.0, 5.0, 2.6),
     radius: float = 0.7,
+    distortion: tuple[float, float, float, float] | None = None,
 ) -> Path:
     """An ETH3D-style scene folder ``root/scene_name`` (see module docstring): a smaller
     room than the 7-Scenes-style one, seen from closer and at a higher resolution
-    (1280 x 960), as ETH3D's close-range DSLR captures."""
+    (1280 x 960), as ETH3D's close-range DSLR captures.
+
+    distortion: (k1, k2, p1, p2): the images are those of an OPENCV camera with this
+    distortion (rendered with the pinhole K, then distorted) and ``cameras.txt`` says so.
+    """
     from .pose import rotmat_to_qvec
 
     base = Path(root) / scene_name
@@ -370,14 +391,19 @@ def write_eth3d(
     for k, (R, t) in enumerate(camera_path(n_images, seed, radius=radius)):
         name = f"img_{k:04d}.png"
         img, depth = render(scene, K, R, t, width, height)
-        _write_png(img_dir / name, img)
+        _write_png(img_dir / name, img if distortion is None else _distort(img, K, distortion))
         scan_pts.append(backproject(depth, K, R, t))
         q = rotmat_to_qvec(R)
         rows.append(
             f"{k + 1} {' '.join(f'{v:.12f}' for v in q)} {' '.join(f'{v:.12f}' for v in t)} 1 "
             f"dslr_images_undistorted/{name}\n\n"
         )
-    (cal / "cameras.txt").write_text(f"1 PINHOLE {width} {height} {K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n")
+    intr = f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}"
+    if distortion is None:
+        (cal / "cameras.txt").write_text(f"1 PINHOLE {width} {height} {intr}\n")
+    else:
+        extra = " ".join(f"{v}" for v in distortion)
+        (cal / "cameras.txt").write_text(f"1 OPENCV {width} {height} {intr} {extra}\n")
     (cal / "images.txt").write_text("".join(rows))
     (cal / "points3D.txt").write_text("")
     from .mapping.export import write_ply_points

@@ -317,3 +317,44 @@ def test_sample_depth_is_bilinear_except_across_edges():
     d = sample_depth(depth, np.array([[1.0, 1.0], [0.5, 0.5], [1.9, 1.0], [2.2, 1.0]]))
     assert d[0] == pytest.approx(2.01, abs=1e-6) and d[1] == pytest.approx(2.0)
     assert d[2] == pytest.approx(2.02) and d[3] == pytest.approx(5.0)  # nearest across the edge
+
+
+def test_distorted_cameras_are_undistorted_for_lines(tmp_path):
+    """A reference model with OPENCV cameras: verification and line lifting work on
+    undistorted coordinates, so the 3D lines land on the true surfaces and reproject onto
+    the raw (distorted) 2D lines they came from."""
+
+    import plloc
+    from plloc.evaluation_lines3d import synthetic_line_metrics
+    from plloc.io import read_features
+    from plloc.mapping.triangulation import triangulate_scene
+    from plloc.synthetic import ETH3D_K, write_eth3d
+
+    K = ETH3D_K.copy()
+    K[:2] *= 0.5
+    write_eth3d(tmp_path / "eth3d", n_images=8, width=640, height=480, K=K, n_scan=1000,
+                distortion=(-0.12, 0.03, 0.001, -0.001))  # fmt: skip
+    images, ref = scene_paths(tmp_path / "eth3d", "synthetic")
+    model = plloc.load_model(max_keypoints=1024, device="cpu")
+    res = triangulate_scene(images, ref, tmp_path / "out", model=model, lift_config=LiftConfig(min_views=3))
+    assert res.reconstruction.cameras[1].model.name == "OPENCV"
+    assert res.summary()["points3D"] > 300 and len(res.line_tracks) >= 10
+    m = synthetic_line_metrics(np.array([t.segment for t in res.line_tracks]), make_scene(0, (4.0, 5.0, 2.6)))
+    assert m["precision@5mm"] >= 0.85  # the same scene with pinhole cameras: 0.91
+    # reprojection through the distorted camera onto the raw detections
+    cam = res.reconstruction.cameras[1]
+    names = sorted(im.name for im in res.reconstruction.images.values())
+    by_name = {im.name: im for im in res.reconstruction.images.values()}
+    errs = []
+    for t in res.line_tracks:
+        for img, li in t.supports:
+            im = by_name[names[img]]
+            raw = read_features(tmp_path / "out" / "features.h5", im.name).lines[li].astype(np.float64)
+            P = np.asarray(im.cam_from_world().matrix())
+            # the 3D line (beyond the segment's extent too), densely sampled
+            samples = t.segment[0] + np.linspace(-1, 2, 600)[:, None] * (t.segment[1] - t.segment[0])
+            xc = samples @ P[:, :3].T + P[:, 3]
+            xc = xc[xc[:, 2] > 1e-3]
+            proj = np.asarray(cam.img_from_cam(np.ascontiguousarray(xc)))
+            errs += [np.min(np.linalg.norm(proj - e, axis=1)) for e in raw]  # endpoints to the curve
+    assert np.median(errs) < 1.0 and np.percentile(errs, 90) < 3.0

@@ -91,6 +91,27 @@ def undistort(camera: pycolmap.Camera, xy: np.ndarray) -> np.ndarray:
     return n @ K[:2, :2].T + K[:2, 2]
 
 
+def undistort_segments(camera: pycolmap.Camera, segs: np.ndarray, samples: int = 9) -> np.ndarray:
+    """2D segments (L x 2 x 2) of a distorted camera -> straight segments of the ideal
+    pinhole camera. A segment detected in a distorted image approximates a curved image of
+    a straight edge; its samples are undistorted and fitted with a line (total least
+    squares), and the undistorted endpoints are projected onto that line."""
+    segs = np.asarray(segs, np.float64).reshape(-1, 2, 2)
+    if camera.model.name in ("SIMPLE_PINHOLE", "PINHOLE") or len(segs) == 0:
+        return segs
+    tt = np.linspace(0, 1, samples)
+    pts = segs[:, :1] + tt[None, :, None] * (segs[:, 1:] - segs[:, :1])  # L x S x 2
+    und = undistort(camera, pts.reshape(-1, 2)).reshape(len(segs), samples, 2)
+    c = und.mean(1, keepdims=True)
+    q = und - c
+    cov = np.einsum("lsi,lsj->lij", q, q)
+    _, vecs = np.linalg.eigh(cov)
+    d = vecs[:, :, 1]  # principal direction
+    ends = und[:, [0, -1]] - c
+    along = np.einsum("lki,li->lk", ends, d)
+    return c + along[..., None] * d[:, None, :]
+
+
 def model_digest(rec: pycolmap.Reconstruction) -> str:
     """Content digest of a model: cameras, image poses, 2D points and 3D points."""
     import hashlib

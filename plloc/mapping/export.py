@@ -125,9 +125,37 @@ def read_tracks(path: str | Path) -> tuple[list[LineTrack], list[str], dict | No
     return tracks, names, identity
 
 
-def export_map(rec, tracks, views, names, output: Path, lines_identity: dict | None) -> dict:
-    """lines.h5, lines.obj, lines.ply (when lines were lifted), points.ply and
-    top_view.png in ``output``."""
+def lines_in_view_png(
+    path: str | Path, image: np.ndarray, view, segments: np.ndarray, edges: np.ndarray, name: str = ""
+) -> Path:
+    """The 3D lines projected into one image: green where the image's own 2D line
+    segments (``edges``, L x 2 x 2) support the projection (``evaluation_lines3d``'s test:
+    within 2 px and 5 deg along at least half of it), red where they do not."""
+    from ..evaluation_lines3d import HeldOutView, project_segment, support_fraction
+    from ..viz import SHIFT, _bgr, _label, _pt, save_png
+
+    h, w = image.shape[:2]
+    hv = HeldOutView(view.K, view.R, view.t, w, h, np.asarray(edges, np.float64))
+    canvas = (_bgr(image) * 0.5).astype(np.uint8)
+    good = bad = 0
+    for seg in np.asarray(segments, np.float64).reshape(-1, 2, 3):
+        p = project_segment(hv, seg)
+        if p is None or np.linalg.norm(p[1] - p[0]) < 5:
+            continue
+        ok = support_fraction(p, hv.lines) >= 0.5
+        good, bad = good + ok, bad + (not ok)
+        cv2.line(canvas, _pt(p[0]), _pt(p[1]), (60, 220, 60) if ok else (50, 50, 240), 2, cv2.LINE_AA, SHIFT)
+    _label(
+        canvas, [name, f"3D lines projected: {good} supported by this image's edges (green), {bad} not (red)"]
+    )
+    return save_png(path, canvas)
+
+
+def export_map(
+    rec, tracks, views, names, output: Path, lines_identity: dict | None, image_dir: Path | None = None
+) -> dict:
+    """lines.h5, lines.obj, lines.ply and lines_in_view.png (when lines were lifted),
+    points.ply and top_view.png in ``output``."""
     segs = np.array([t.segment for t in tracks]).reshape(-1, 2, 3)
     pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
     cols = np.array([p.color for p in rec.points3D.values()]).reshape(-1, 3)
@@ -137,6 +165,23 @@ def export_map(rec, tracks, views, names, output: Path, lines_identity: dict | N
         out["lines_h5"] = write_tracks(output / "lines.h5", tracks, names, lines_identity)
         out["lines_obj"] = write_obj(output / "lines.obj", segs)
         out["lines_ply"] = write_ply_lines(output / "lines.ply", segs)
+        pinhole = False
+        if image_dir is not None and tracks:
+            from ..image import read_image
+
+            counts = np.bincount(
+                [i for t in tracks for i in {s[0] for s in t.supports}], minlength=len(views)
+            )
+            k = int(np.argmax(counts))
+            by_name = {im.name: im for im in rec.images.values()}
+            pinhole = rec.cameras[by_name[names[k]].camera_id].model.name in ("SIMPLE_PINHOLE", "PINHOLE")
+        if pinhole:  # drawn on the raw image, so only where it has no distortion
+            img = read_image(Path(image_dir) / names[k])
+            if img.ndim == 2:
+                img = np.repeat(img[..., None], 3, axis=2)
+            out["lines_in_view"] = lines_in_view_png(
+                output / "lines_in_view.png", img, views[k], segs, views[k].lines, names[k]
+            )
     out["points_ply"] = write_ply_points(output / "points.ply", pts, cols)
     out["top_view"] = top_view_png(output / "top_view.png", pts, segs, cams)
     return out

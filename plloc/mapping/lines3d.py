@@ -1,23 +1,43 @@
-"""3D line lifting (LIMAP-like): two-view proposals, tracks, robust aggregation, filters.
+"""3D line lifting (LIMAP-like): proposals, multi-view scoring, tracks, merging, refinement.
 
 Given cameras and poses (a pycolmap Reconstruction or plain arrays), each image's 2D
 segments and the line matches of image pairs, ``lift_lines`` returns 3D segments with
 their tracks. Steps:
 
-1. proposals: for a match (line i in image a, line j in image b), intersect the two
-   planes through each camera centre and its 2D line; degenerate when the planes are
-   nearly parallel (the 2D line is close to an epipolar line, angle < ``min_plane_angle``)
-   or the segment is behind a camera; the 3D segment spans image a's endpoints. A
-   proposal is kept when its reprojection into image b lies within ``max_reproj`` px of
-   line j (mean endpoint-to-line distance) and overlaps it;
-2. tracks: union-find over the 2D lines linked by kept proposals;
-3. aggregation: the 3D line through the track's proposal endpoints by a robust
-   (iteratively reweighted) principal-axis fit, endpoints = the extent of the supporting
-   2D lines back-projected onto it (10th/90th percentiles);
-4. filters: each support must reproject within ``max_reproj`` px and ``max_angle``
-   degrees; tracks need >= ``min_views`` supporting images.
+1. **proposals.** For a match (line i of image a, line j of image b): the intersection of
+   the two planes through each camera centre and its 2D line. Its conditioning is the
+   angle between the planes (near 0 when the 2D line is close to an epipolar line); below
+   ``min_plane_angle`` it is degenerate and dropped. A proposal is kept when it
+   reprojects onto line j. Point-guided proposals (beyond LIMAP's two-view ones; plloc's
+   own): a robust 3D line through the triangulated points observed on a 2D line, which
+   also rescues matches whose plane intersection is degenerate.
+2. **multi-view scoring.** Every proposal is projected into all views; a view *agrees*
+   when one of its 2D lines lies within ``score_dist`` px of the projection (both
+   endpoints), within ``score_angle`` deg, overlapping it by at least ``score_overlap``
+   of the 2D line's length, and the view does not see the line along its viewing rays
+   (the angle between the 3D line and the ray to it is at least ``min_view_angle``:
+   there the 2D line says little about depth). A proposal's score sums, over the views
+   other than its own, 1 - distance / score_dist of the agreeing line. Each 2D line keeps
+   its best proposal if at least ``min_views`` - 1 other views agree with it.
+3. **tracks.** Greedy clustering, strongest proposals first: a 2D line joins the lines its
+   best proposal agrees with, never two lines of one image in a track.
+4. **aggregation.** A robust (IRLS) line through the members' proposals, weighted by score
+   and conditioning; *completion*: every view is searched again for the 2D line that
+   agrees with it (lines missed by the matcher join the track, members that disagree
+   leave it); the segment spans the 10th-90th percentile of the supporting endpoints'
+   rays.
+5. **merging.** Tracks whose 3D lines are collinear and overlap (fragments of one edge)
+   are merged when every support still agrees with the refitted line.
+6. **refinement** (``refine``): joint least squares of each line with the cameras fixed:
+   perpendicular distances of the supporting 2D endpoints to the projected line, weighted
+   by the 2D line's length (a long segment pins its line more tightly), plus the distance
+   of the 3D points observed on the supporting 2D lines to the 3D line (point-on-line),
+   in pixels at their depth.
+7. **filters.** Each support must reproject within ``max_reproj`` px and ``max_angle``
+   deg and not be near-ray; tracks need ``min_views`` supporting images.
 
-Coordinates: 2D in COLMAP pixels, poses ``cam_from_world``, 3D in the world frame.
+Coordinates: 2D in COLMAP pixels (undistorted, see ``views_from_reconstruction``), poses
+``cam_from_world``, 3D in the world frame.
 """
 
 from __future__ import annotations
@@ -25,6 +45,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from ..config import check_range
+from ._lines3d_core import best_agreeing
 
 
 @dataclass
@@ -72,15 +95,38 @@ class LineTrack:
         return len({i for i, _ in self.supports})
 
 
-@dataclass
+@dataclass(frozen=True)
 class LiftConfig:
-    min_plane_angle: float = 5.0  # degrees
-    min_ray_angle: float = 10.0  # degrees: rays closer to the 3D line do not bound its extent
-    max_reproj: float = 3.0  # px
-    max_angle: float = 5.0  # degrees
-    min_views: int = 3
+    """Options of ``lift_lines`` (angles in degrees, distances in pixels)."""
+
+    min_plane_angle: float = 2.0  # two-view proposals: smallest angle between the back-projected planes
+    min_ray_angle: float = 10.0  # rays closer to the 3D line do not bound its extent
+    min_view_angle: float = 15.0  # a view seeing the line within this of its rays does not support it
+    max_reproj: float = 2.0  # final support check: mean endpoint distance to the projected line
+    max_angle: float = 3.0
+    score_dist: float = 1.5  # multi-view scoring / completion: a 2D line agrees within this ...
+    score_angle: float = 3.0  # ... and this angle ...
+    score_overlap: float = 0.5  # ... covering at least this share of the 2D line
+    min_views: int = 4
     min_length_3d: float = 0.0
-    refine: bool = False  # least-squares refinement of each track with the cameras fixed (slower)
+    merge_angle: float = 2.0  # collinear tracks within this angle are merge candidates
+    refine: bool = True
+    point_weight: float = 0.0  # point-on-line terms in the refinement (measured: no gain, README)
+
+    def __post_init__(self):
+        check_range(self.min_views, "min_views", 2)
+        for name in (
+            "min_plane_angle",
+            "min_ray_angle",
+            "min_view_angle",
+            "max_angle",
+            "score_angle",
+            "merge_angle",
+        ):
+            check_range(getattr(self, name), name, 0.0, 90.0)
+        for name in ("max_reproj", "score_dist"):
+            check_range(getattr(self, name), name, 0.0)
+        check_range(self.score_overlap, "score_overlap", 0.0, 1.0)
 
 
 def _ray_plane(origin: np.ndarray, dirs: np.ndarray, plane: np.ndarray) -> np.ndarray:
@@ -117,8 +163,9 @@ def line_reprojection(
 
 def two_view_proposals(
     va: View, vb: View, matches: np.ndarray, conf: LiftConfig
-) -> tuple[np.ndarray, np.ndarray]:
-    """3D segments (M x 2 x 3) for the line matches of one pair, and which are valid."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """3D segments (M x 2 x 3) for the line matches of one pair, which are valid, and
+    their conditioning (sine of the angle between the two back-projected planes)."""
     la, lb = va.lines[matches[:, 0]], vb.lines[matches[:, 1]]
     pa, pb = va.planes(la), vb.planes(lb)
     cosang = np.abs(np.einsum("ij,ij->i", pa[:, :3], pb[:, :3]))
@@ -132,37 +179,23 @@ def two_view_proposals(
     dist, ang, overlap = line_reprojection(vb, seg, lb)
     ok &= (dist <= conf.max_reproj) & (ang <= conf.max_angle) & overlap
     ok &= np.isfinite(seg).all((1, 2))
-    return seg, ok
+    return seg, ok, np.sqrt(np.clip(1 - cosang**2, 0, 1))
 
 
-class _UnionFind:
-    def __init__(self):
-        self.parent: dict = {}
-
-    def find(self, x):
-        self.parent.setdefault(x, x)
-        while self.parent[x] != x:
-            self.parent[x] = self.parent[self.parent[x]]
-            x = self.parent[x]
-        return x
-
-    def union(self, a, b):
-        ra, rb = self.find(a), self.find(b)
-        if ra != rb:
-            self.parent[rb] = ra
-
-
-def _fit_line(points: np.ndarray, iters: int = 5) -> tuple[np.ndarray, np.ndarray]:
+def _fit_line(
+    points: np.ndarray, weights: np.ndarray | None = None, iters: int = 5
+) -> tuple[np.ndarray, np.ndarray]:
     """Robust principal axis (centre, unit direction) of 3D points (IRLS, Cauchy weights)."""
-    w = np.ones(len(points))
+    base = np.ones(len(points)) if weights is None else np.asarray(weights, np.float64)
+    w = base.copy()
     c, d = points.mean(0), np.array([1.0, 0, 0])
     for _ in range(iters):
-        c = (w[:, None] * points).sum(0) / w.sum()
+        c = (w[:, None] * points).sum(0) / max(w.sum(), 1e-12)
         q = (points - c) * np.sqrt(w)[:, None]
         d = np.linalg.svd(q, full_matrices=False)[2][0]
         r = np.linalg.norm(np.cross(points - c, d), axis=1)
         scale = max(np.median(r), 1e-6)
-        w = 1.0 / (1.0 + (r / (2 * scale)) ** 2)
+        w = base / (1.0 + (r / (2 * scale)) ** 2)
     return c, d
 
 
@@ -188,14 +221,7 @@ def point_guided_proposals(
     segs = view.lines
     if len(xy) < min_points or len(segs) == 0:
         return out
-    a, b = segs[:, 0], segs[:, 1]
-    d = b - a
-    ln = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-    u = d / ln[:, None]
-    rel = xy[None] - a[:, None]  # L x P x 2
-    along_t = np.einsum("lpc,lc->lp", rel, u)
-    perp = np.abs(rel[..., 0] * u[:, None, 1] - rel[..., 1] * u[:, None, 0])
-    near = (perp <= max_dist) & (along_t >= 0) & (along_t <= ln[:, None])
+    near = points_on_lines(segs, xy, max_dist)
     for li in np.flatnonzero(near.sum(1) >= min_points):
         P = X[near[li]]
         c, dirn = _fit_line(P)
@@ -209,6 +235,121 @@ def point_guided_proposals(
         s = _closest_on_line(c, dirn, view.center, rays)
         out[int(li)] = np.stack([c + s[0] * dirn, c + s[1] * dirn])
     return out
+
+
+def points_on_lines(segs: np.ndarray, xy: np.ndarray, max_dist: float) -> np.ndarray:
+    """L x P: 2D points within ``max_dist`` px of each segment (inside its extent)."""
+    a, b = segs[:, 0], segs[:, 1]
+    d = b - a
+    ln = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    u = d / ln[:, None]
+    rel = xy[None] - a[:, None]  # L x P x 2
+    along_t = np.einsum("lpc,lc->lp", rel, u)
+    perp = np.abs(rel[..., 0] * u[:, None, 1] - rel[..., 1] * u[:, None, 0])
+    return (perp <= max_dist) & (along_t >= 0) & (along_t <= ln[:, None])
+
+
+# ---- multi-view agreement ---------------------------------------------------------------------
+
+
+class _ViewLines:
+    """Per view: unit directions and lengths of its 2D lines (computed once)."""
+
+    def __init__(self, view: View):
+        self.view = view
+        seg = view.lines.reshape(-1, 2, 2)
+        d = seg[:, 1] - seg[:, 0]
+        self.length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        self.dir = d / self.length[:, None]
+        self.seg = seg
+        # lines sorted by direction angle in [0, pi): candidates of a projection are a range
+        ang = np.mod(np.arctan2(self.dir[:, 1], self.dir[:, 0]), np.pi)
+        self.order = np.argsort(ang, kind="stable")
+        self.sorted_angle = ang[self.order]
+
+
+def agreeing_lines(
+    vl: _ViewLines, segs3d: np.ndarray, conf: LiftConfig, chunk: int = 4096
+) -> tuple[np.ndarray, np.ndarray]:
+    """``_agreeing_lines`` in chunks of proposals (bounded memory)."""
+    if len(segs3d) <= chunk:
+        return _agreeing_lines(vl, segs3d, conf)
+    parts = [_agreeing_lines(vl, segs3d[i : i + chunk], conf) for i in range(0, len(segs3d), chunk)]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def _agreeing_lines(vl: _ViewLines, segs3d: np.ndarray, conf: LiftConfig) -> tuple[np.ndarray, np.ndarray]:
+    """For each 3D segment (P x 2 x 3): the index of the 2D line of this view that agrees
+    best with its projection (-1 when none) and that line's mean endpoint distance (px).
+
+    Agreement: both endpoints of the 2D line within ``score_dist`` of the projected line,
+    direction within ``score_angle``, at least ``score_overlap`` of the 2D line inside the
+    projected segment, the 3D segment in front of the camera and not seen along the rays
+    (``min_view_angle``)."""
+    n = len(segs3d)
+    best = np.full(n, -1, np.int64)
+    bdist = np.full(n, np.inf)
+    if n == 0 or len(vl.seg) == 0:
+        return best, bdist
+    v = vl.view
+    p, z = v.project(segs3d.reshape(-1, 3))
+    p, z = p.reshape(n, 2, 2), z.reshape(n, 2)
+    d3 = segs3d[:, 1] - segs3d[:, 0]
+    d3 /= np.maximum(np.linalg.norm(d3, axis=1, keepdims=True), 1e-12)
+    ray = segs3d.mean(1) - v.center
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+    sharp = np.abs((d3 * ray).sum(1)) < np.cos(np.radians(conf.min_view_angle))
+    valid = (z > 1e-6).all(1) & sharp & np.isfinite(p).all((1, 2))
+    pd = p[:, 1] - p[:, 0]
+    plen = np.linalg.norm(pd, axis=1)
+    valid &= plen > 1.0
+    idx = np.flatnonzero(valid)
+    if len(idx) == 0:
+        return best, bdist
+    u = pd[idx] / plen[idx, None]
+    qa = np.mod(np.arctan2(u[:, 1], u[:, 0]), np.pi)
+    bi, bd = best_agreeing(
+        np.ascontiguousarray(p[idx, 0]),
+        np.ascontiguousarray(p[idx, 1]),
+        qa,
+        vl.sorted_angle,
+        vl.order,
+        np.ascontiguousarray(vl.seg, np.float64),
+        vl.length,
+        float(np.radians(conf.score_angle)),
+        float(conf.score_dist),
+        float(conf.score_overlap),
+    )
+    best[idx], bdist[idx] = bi, bd
+    return best, bdist
+
+
+# ---- lifting ------------------------------------------------------------------------------
+
+
+class _UnionFind:
+    def __init__(self):
+        self.parent: dict = {}
+        self.images: dict = {}
+
+    def find(self, x):
+        self.parent.setdefault(x, x)
+        self.images.setdefault(x, {x[0]})
+        while self.parent[x] != x:
+            self.parent[x] = self.parent[self.parent[x]]
+            x = self.parent[x]
+        return x
+
+    def union_if_disjoint(self, a, b) -> bool:
+        """Join two clusters unless they hold lines of the same image."""
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return True
+        if self.images[ra] & self.images[rb]:
+            return False
+        self.parent[rb] = ra
+        self.images[ra] |= self.images.pop(rb)
+        return True
 
 
 def _bounded(
@@ -226,7 +367,41 @@ def _bounded(
     if len(s) < 2:
         return None
     lo, hi = np.percentile(s, [10, 90])
+    if hi - lo <= 0:
+        return None
     return np.stack([c + lo * d, c + hi * d])
+
+
+def _complete_all(
+    vls: list[_ViewLines], segs: list[np.ndarray], conf: LiftConfig
+) -> list[list[tuple[int, int]]]:
+    """For each 3D segment, the best agreeing 2D line of every view (track completion)."""
+    out: list[list[tuple[int, int]]] = [[] for _ in segs]
+    if not segs:
+        return out
+    arr = np.array(segs)
+    for k, vl in enumerate(vls):
+        best, _ = agreeing_lines(vl, arr, conf)
+        for t in np.flatnonzero(best >= 0):
+            out[t].append((k, int(best[t])))
+    return out
+
+
+def _collect_proposals(views, line_matches, conf, guided):
+    """Node (image, line) -> list of (segment, conditioning)."""
+    props: dict[tuple[int, int], list[tuple[np.ndarray, float]]] = {}
+    for (a, b), m in line_matches.items():
+        if len(m) == 0:
+            continue
+        m = np.asarray(m, np.int64)
+        for (x, y), mm in (((a, b), m), ((b, a), m[:, ::-1])):
+            seg, ok, cond = two_view_proposals(views[x], views[y], mm, conf)
+            for (i, _j), s, c in zip(mm[ok], seg[ok], cond[ok], strict=True):
+                props.setdefault((x, int(i)), []).append((s, float(c)))
+    for x, g in guided.items():
+        for i, s in g.items():
+            props.setdefault((x, int(i)), []).append((s, 1.0))
+    return props
 
 
 def lift_lines(
@@ -240,88 +415,242 @@ def lift_lines(
     Args:
         views: cameras, poses and 2D segments of each image.
         line_matches: (a, b) -> M x 2 int (line index in a, in b).
-        point_obs: optional image index -> (N x 2 observations, N x 3 triangulated points):
-            adds point-guided proposals, which also link line matches whose two-view
-            plane intersection is degenerate (line close to an epipolar line).
+        point_obs: optional image index -> (N x 2 observations, N x 3 triangulated points
+            [, N point ids]): point-guided proposals, and point-on-line terms in the
+            refinement (ids tell which observations in different images are one point).
     """
     conf = config or LiftConfig()
+    point_obs = point_obs or {}
+    guided = {k: point_guided_proposals(views[k], obs[0], obs[1], conf) for k, obs in point_obs.items()}
+    props = _collect_proposals(views, line_matches, conf, guided)
+    if not props:
+        return []
+    vls = [_ViewLines(v) for v in views]
+
+    # multi-view scoring: all proposals at once, view by view
+    nodes = sorted(props)
+    flat = [(n, s, c) for n in nodes for s, c in props[n]]
+    segs = np.array([s for _, s, _ in flat])
+    owner = np.array([n[0] for n, _, _ in flat])
+    score = np.zeros(len(flat))
+    agree = np.full((len(flat), len(views)), -1, np.int64)
+    for k, vl in enumerate(vls):
+        best, dist = agreeing_lines(vl, segs, conf)
+        best[owner == k] = -1  # a proposal's own view does not vote for it
+        agree[:, k] = best
+        score += np.where(best >= 0, 1.0 - dist / max(conf.score_dist, 1e-9), 0.0)
+    nviews = (agree >= 0).sum(1)
+    start = 0
+    best_of: dict[tuple[int, int], int] = {}
+    for n in nodes:
+        k = len(props[n])
+        j = start + int(np.argmax(score[start : start + k] + 1e-3 * np.array([c for _, c in props[n]])))
+        if nviews[j] >= conf.min_views - 1:
+            best_of[n] = j
+        start += k
+
+    # tracks: strongest proposals first, one line per image
     uf = _UnionFind()
-    props: dict[tuple[int, int], list[np.ndarray]] = {}
-    guided = {k: point_guided_proposals(views[k], *obs, conf) for k, obs in (point_obs or {}).items()}
-    for (a, b), m in line_matches.items():
-        if len(m) == 0:
-            continue
-        m = np.asarray(m, np.int64)
-        for (x, y), mm in (((a, b), m), ((b, a), m[:, ::-1])):
-            seg, ok = two_view_proposals(views[x], views[y], mm, conf)
-            for (i, j), s in zip(mm[ok], seg[ok], strict=True):
-                uf.union((x, int(i)), (y, int(j)))
-                props.setdefault((x, int(i)), []).append(s)
-            # point-guided: a proposal of line i that reprojects onto line j links them too
-            gx = guided.get(x, {})
-            for (i, j), k in zip(mm, ok, strict=True):
-                g = gx.get(int(i))
-                if g is None or k:
-                    continue
-                dist, ang, ov = line_reprojection(views[y], g[None], views[y].lines[int(j)][None])
-                if dist[0] <= conf.max_reproj and ang[0] <= conf.max_angle and ov[0]:
-                    uf.union((x, int(i)), (y, int(j)))
-                    props.setdefault((x, int(i)), []).append(g)
+    for n in sorted(best_of, key=lambda m: -score[best_of[m]]):
+        j = best_of[n]
+        uf.find(n)
+        for k in np.flatnonzero(agree[j] >= 0):
+            uf.union_if_disjoint(n, (int(k), int(agree[j, k])))
     groups: dict = {}
-    for node in props:
-        groups.setdefault(uf.find(node), set()).add(node)
+    for n in best_of:
+        groups.setdefault(uf.find(n), []).append(n)
+
+    fitted = []
+    for members in groups.values():
+        pts = np.concatenate([segs[best_of[m]] for m in members])
+        w = np.repeat([max(score[best_of[m]], 1e-3) * flat[best_of[m]][2] for m in members], 2)
+        c, d = _fit_line(pts, w)
+        seg = _bounded(views, members, c, d, conf)
+        if seg is not None:
+            fitted.append((c, d, seg))
     tracks = []
-    for nodes in groups.values():
-        if len({i for i, _ in nodes}) < conf.min_views:
+    for (c, d, _), sup in zip(fitted, _complete_all(vls, [f[2] for f in fitted], conf), strict=True):
+        if len({i for i, _ in sup}) < conf.min_views:
             continue
-        pts = np.concatenate([np.concatenate(props[n]) for n in nodes if n in props])
-        c, d = _fit_line(pts)
-        # supports: reprojection checks against the fitted infinite line
-        nodes = sorted(nodes)
-        seg_inf = np.stack([c - d, c + d])
-        keep = []
-        for img, li in nodes:
-            dist, ang, _ = line_reprojection(views[img], seg_inf[None], views[img].lines[li][None])
-            if dist[0] <= conf.max_reproj and ang[0] <= conf.max_angle:
-                keep.append((img, li))
-        if len({i for i, _ in keep}) < conf.min_views:
+        seg = _bounded(views, sup, c, d, conf)
+        if seg is not None:
+            tracks.append(LineTrack(seg, sup))
+    tracks = _merge_collinear(views, vls, tracks, conf)
+    if conf.refine and tracks:
+        refined = refine_segments(views, tracks, point_obs, conf.point_weight)
+        for k, seg in enumerate(refined):
+            d2 = (seg[1] - seg[0]) / max(np.linalg.norm(seg[1] - seg[0]), 1e-12)
+            b = _bounded(views, tracks[k].supports, seg[0], d2, conf)
+            tracks[k] = LineTrack(tracks[k].segment if b is None else b, tracks[k].supports)
+    out = []
+    for tr in tracks:
+        seg = tr.segment
+        sup = [s for s in tr.supports if _support_ok(views[s[0]], seg, s[1], conf)]
+        if len({i for i, _ in sup}) < conf.min_views or np.linalg.norm(seg[1] - seg[0]) <= conf.min_length_3d:
             continue
-        seg = _bounded(views, keep, c, d, conf)
-        if seg is None:
+        out.append(LineTrack(seg, sup))
+    return out
+
+
+def _support_ok(view: View, seg: np.ndarray, li: int, conf: LiftConfig) -> bool:
+    dist, ang, ov = line_reprojection(view, seg[None], view.lines[li][None])
+    d = (seg[1] - seg[0]) / max(np.linalg.norm(seg[1] - seg[0]), 1e-12)
+    ray = seg.mean(0) - view.center
+    ray /= max(np.linalg.norm(ray), 1e-12)
+    sharp = abs(d @ ray) < np.cos(np.radians(conf.min_view_angle))
+    return bool(dist[0] <= conf.max_reproj and ang[0] <= conf.max_angle and ov[0] and sharp)
+
+
+def _merge_collinear(views, vls, tracks: list[LineTrack], conf: LiftConfig) -> list[LineTrack]:
+    """Merge tracks whose 3D segments are collinear and overlap, when every support of
+    both agrees with the line refitted to their union."""
+    if len(tracks) < 2:
+        return tracks
+    segs = np.array([t.segment for t in tracks])
+    d = segs[:, 1] - segs[:, 0]
+    ln = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+    u = d / ln[:, None]
+    cos = np.abs(u @ u.T)
+    mid = segs.mean(1)
+    parent = list(range(len(tracks)))
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    cand = np.argwhere(np.triu(cos >= np.cos(np.radians(conf.merge_angle)), 1))
+    for i, j in cand:
+        # close in space: j's midpoint within 2 % of i's length from i's line, and overlapping
+        rel = mid[j] - segs[i, 0]
+        off = np.linalg.norm(rel - (rel @ u[i]) * u[i])
+        if off > 0.02 * max(ln[i], ln[j]):
             continue
-        if conf.refine:  # refine the infinite line, then re-bound it by the same rays
-            r = refine_segment(views, seg, keep)
-            d2 = (r[1] - r[0]) / max(np.linalg.norm(r[1] - r[0]), 1e-12)
-            seg2 = _bounded(views, keep, r[0], d2, conf)
-            seg = seg if seg2 is None else seg2
-        if np.linalg.norm(seg[1] - seg[0]) <= conf.min_length_3d:
+        t = (segs[j] - segs[i, 0]) @ u[i]
+        if max(t.min(), 0) > min(t.max(), ln[i]) + 0.1 * ln[i]:
             continue
-        dist, overlap = line_reprojection_many(views, seg, keep)
-        keep = [k for k, dd, ov in zip(keep, dist, overlap, strict=True) if dd <= conf.max_reproj and ov]
-        if len({i for i, _ in keep}) >= conf.min_views:
-            tracks.append(LineTrack(seg, keep))
-    return tracks
+        ri, rj = find(i), find(j)
+        if ri == rj:
+            continue
+        sup = sorted(set(tracks[ri].supports) | set(tracks[rj].supports))
+        pts = np.concatenate([tracks[ri].segment, tracks[rj].segment])
+        c, dd = _fit_line(pts)
+        seg = _bounded(views, sup, c, dd, conf)
+        if seg is None or not all(_support_ok(views[a], seg, b, conf) for a, b in sup):
+            continue
+        tracks[ri] = LineTrack(seg, sup)
+        parent[rj] = ri
+    return [tracks[k] for k in range(len(tracks)) if find(k) == k]
 
 
-def refine_segment(views: list[View], seg: np.ndarray, supports) -> np.ndarray:
-    """Refine a 3D segment with fixed cameras: minimise the perpendicular distances (px) of
-    the supporting 2D endpoints to the projected line (scipy least_squares, soft-L1)."""
-    from scipy.optimize import least_squares
+def refine_segments(
+    views: list[View],
+    tracks: list[LineTrack],
+    point_obs: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    point_weight: float = 1.0,
+    iterations: int = 10,
+) -> list[np.ndarray]:
+    """Refine 3D segments with fixed cameras, all tracks at once (batched Levenberg-
+    Marquardt, Cauchy-robust, numeric Jacobian). Residuals of a track: the perpendicular
+    distances (px) of its supporting 2D endpoints to the projected line, weighted by
+    sqrt(2D length / 30 px) (a long segment pins its line more tightly), and, weighted by
+    ``point_weight``, the distances of the 3D points observed on the supporting 2D lines
+    (within 1.5 px) of at least two of the track's views to the 3D line, in pixels at
+    their depth. A track keeps its refined
+    segment only when its robust cost went down."""
+    T = len(tracks)
+    x = np.array([t.segment for t in tracks], np.float64).reshape(T, 6)
+    Ps = [v.K @ np.c_[v.R, v.t] for v in views]
+    rows_t, rows_P, rows_xy, rows_w = [], [], [], []
+    pts_t, pts_X, pts_s = [], [], []
+    for k, tr in enumerate(tracks):
+        for i, li in tr.supports:
+            l2 = views[i].lines[li]
+            w = np.sqrt(max(float(np.linalg.norm(l2[1] - l2[0])), 1.0) / 30.0)
+            for e in l2:
+                rows_t.append(k)
+                rows_P.append(i)
+                rows_xy.append(e)
+                rows_w.append(w)
+        if not (point_obs and point_weight > 0):
+            continue
+        # 3D points observed on the track's 2D lines in at least two of its views (a point
+        # seen on the line in one view only may lie on a surface behind an occluding edge)
+        seen: dict = {}
+        for i, li in tr.supports:
+            if i not in point_obs:
+                continue
+            xy, X, ids = point_obs[i] if len(point_obs[i]) == 3 else (*point_obs[i], None)
+            on = np.flatnonzero(points_on_lines(views[i].lines[li][None], xy, 1.5)[0])
+            for q in on:
+                key = int(ids[q]) if ids is not None else tuple(np.round(X[q], 9))
+                seen.setdefault(key, [X[q], set(), i])[1].add(i)
+        for X, imgs, i in seen.values():
+            if len(imgs) >= 2:
+                v = views[i]
+                z = X @ v.R[2] + v.t[2]
+                f = 0.5 * (v.K[0, 0] + v.K[1, 1])
+                pts_t.append(k)
+                pts_X.append(X[None])
+                pts_s.append(np.array([point_weight * f / max(z, 1e-6)]))
+    rt, rw = np.array(rows_t), np.array(rows_w)
+    rP = np.stack([Ps[i] for i in rows_P])
+    rxy = np.array(rows_xy)
+    pt = np.array(pts_t, np.int64)
+    pX = np.concatenate(pts_X) if pts_X else np.zeros((0, 3))
+    ps = np.concatenate(pts_s) if pts_s else np.zeros(0)
 
-    data = [(views[i], views[i].lines[li]) for i, li in supports]
+    def residuals(xx: np.ndarray) -> np.ndarray:
+        A, B = xx[rt, :3], xx[rt, 3:]
+        pa = np.einsum("rij,rj->ri", rP, np.c_[A, np.ones(len(A))])
+        pb = np.einsum("rij,rj->ri", rP, np.c_[B, np.ones(len(B))])
+        pa, pb = pa[:, :2] / pa[:, 2:3], pb[:, :2] / pb[:, 2:3]
+        d = pb - pa
+        n = np.c_[-d[:, 1], d[:, 0]] / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        r_lines = rw * ((rxy - pa) * n).sum(1)
+        if not len(pt):
+            return r_lines
+        a, bb = xx[pt, :3], xx[pt, 3:]
+        u = (bb - a) / np.maximum(np.linalg.norm(bb - a, axis=1, keepdims=True), 1e-12)
+        rel = pX - a
+        perp = rel - (rel * u).sum(1, keepdims=True) * u
+        return np.r_[r_lines, ps * np.sqrt((perp**2).sum(1) + 1e-12)]
 
-    def residuals(x):
-        s3 = x.reshape(2, 3)
-        out = []
-        for v, l2 in data:
-            p, _ = v.project(s3)
-            d = p[1] - p[0]
-            n = np.array([-d[1], d[0]]) / max(np.linalg.norm(d), 1e-9)
-            out.extend((l2 - p[0]) @ n)
-        return np.asarray(out)
+    owner = np.r_[rt, pt]
 
-    res = least_squares(residuals, seg.reshape(-1), loss="soft_l1", f_scale=1.0, max_nfev=50)
-    return res.x.reshape(2, 3) if res.success else seg
+    def cost(r: np.ndarray) -> np.ndarray:  # Cauchy, scale 1 px, per track
+        return np.bincount(owner, np.log1p(r**2), minlength=T)
+
+    r = residuals(x)
+    c0 = cost(r)
+    lam = np.full(T, 1e-3)
+    scale = np.maximum(np.abs(x), 1.0) * 1e-6
+    for _ in range(iterations):
+        J = np.empty((len(r), 6))
+        for j in range(6):
+            xp = x.copy()
+            xp[:, j] += scale[:, j]
+            J[:, j] = (residuals(xp) - r) / scale[owner, j]
+        wr = 1.0 / (1.0 + r**2)  # IRLS weights of the Cauchy loss
+        JTJ = np.zeros((T, 6, 6))
+        JTr = np.zeros((T, 6))
+        np.add.at(JTJ, owner, (wr[:, None, None] * J[:, :, None] * J[:, None, :]))
+        np.add.at(JTr, owner, wr[:, None] * J * r[:, None])
+        H = JTJ + lam[:, None, None] * (
+            np.eye(6)[None] * (np.diagonal(JTJ, axis1=1, axis2=2)[:, :, None] + 1e-9)
+        )
+        step = -np.linalg.solve(H, JTr[..., None])[..., 0]
+        x_new = x + step
+        r_new = residuals(x_new)
+        c_new = cost(r_new)
+        better = np.isfinite(c_new) & (c_new < cost(r))
+        x = np.where(better[:, None], x_new, x)
+        lam = np.where(better, lam * 0.3, lam * 10)
+        r = residuals(x)
+    keep = cost(r) < c0
+    out = np.where(keep[:, None], x, np.array([t.segment for t in tracks]).reshape(T, 6))
+    return [o.reshape(2, 3) for o in out]
 
 
 def line_reprojection_many(views: list[View], seg: np.ndarray, supports) -> tuple[np.ndarray, np.ndarray]:
@@ -341,9 +670,9 @@ def track_errors(views: list[View], tracks: list[LineTrack]) -> np.ndarray:
 
 def views_from_reconstruction(rec, lines_by_name: dict[str, np.ndarray]) -> tuple[list[View], list[str]]:
     """Views of a pycolmap Reconstruction's registered images. Cameras with distortion
-    are replaced by the pinhole camera with their calibration matrix and the 2D line
-    endpoints are undistorted into it (``colmap.undistort``)."""
-    from .colmap import undistort
+    are replaced by the pinhole camera with their calibration matrix and the 2D lines are
+    undistorted into it (``colmap.undistort_segments``)."""
+    from .colmap import undistort_segments
 
     names, views = [], []
     for im in sorted(rec.images.values(), key=lambda x: x.name):
@@ -352,7 +681,7 @@ def views_from_reconstruction(rec, lines_by_name: dict[str, np.ndarray]) -> tupl
         P = np.asarray(im.cam_from_world().matrix())
         cam = rec.cameras[im.camera_id]
         segs = np.asarray(lines_by_name[im.name], np.float64).reshape(-1, 2, 2)
-        segs = undistort(cam, segs.reshape(-1, 2)).reshape(-1, 2, 2)
+        segs = undistort_segments(cam, segs)
         views.append(View(cam.calibration_matrix(), P[:, :3], P[:, 3], segs))
         names.append(im.name)
     return views, names

@@ -165,7 +165,7 @@ def reconstruct(
         tracks, views, vnames = lift_scene_lines(rec, feats, pm, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
         lines_identity = {"stage": "lines", "model": model_digest(rec), "lift": asdict(lift)}
-        result.outputs = export_map(rec, tracks, views, vnames, output, lines_identity)
+        result.outputs = export_map(rec, tracks, views, vnames, output, lines_identity, images)
     else:
         result.outputs = export_map(rec, [], [], [], output, None)
     result.outputs["map"] = write_map_identity(output, rec, feats, lines_identity)

@@ -131,10 +131,10 @@ def lift_scene_lines(rec, features: Path, pair_matches: dict, config: LiftConfig
     by_name = {im.name: im for im in rec.images.values()}
     for k, n in enumerate(names):
         im = by_name[n]
-        pts = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in im.points2D if p.has_point3D()]
+        pts = [(p.xy, rec.points3D[p.point3D_id].xyz, p.point3D_id) for p in im.points2D if p.has_point3D()]
         if pts:
-            xy = undistort(rec.cameras[im.camera_id], np.array([a for a, _ in pts]))
-            obs[k] = (xy, np.array([b for _, b in pts]))
+            xy = undistort(rec.cameras[im.camera_id], np.array([a for a, _, _ in pts]))
+            obs[k] = (xy, np.array([b for _, b, _ in pts]), np.array([c for _, _, c in pts]))
     tracks = lift_lines(views, lm, config, point_obs=obs)
     return tracks, views, names
 
@@ -275,7 +275,7 @@ def triangulate_scene(
         tracks, views, vnames = lift_scene_lines(tri, feats, pair_matches, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
         lines_identity = {"stage": "lines", "model": model_digest(tri), "lift": asdict(lift)}
-        result.outputs = export_map(tri, tracks, views, vnames, output, lines_identity)
+        result.outputs = export_map(tri, tracks, views, vnames, output, lines_identity, images)
     else:
         result.outputs = export_map(tri, [], [], [], output, None)
     result.outputs["map"] = write_map_identity(output, tri, feats, lines_identity)
