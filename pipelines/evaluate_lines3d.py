@@ -7,8 +7,9 @@ For each scene the map is built by plloc's known-pose pipeline (``triangulate_sc
 embedded model, defaults) from the even-indexed views; the odd-indexed views are held out
 (``--all-views`` also builds the map from every view, for the near-ray fraction and the
 top view). Printed per scene: lines, visible, confirmed, precision, the near-ray fraction
-and the time of the mapping run; on the synthetic ETH3D-style scene also the share of line
-length within 1 / 5 / 10 mm of the true surfaces and the edge recall. ``castle`` is the
+and the time of the mapping run; on the synthetic ETH3D-style scene (12 views) also, for the
+map of every view, the share of line length within 1 / 5 / 10 mm of the true surfaces and
+the edge recall. ``castle`` is the
 validation scene (options are chosen there); ``fountain`` and ``synthetic`` are reported.
 ``--perturb S`` adds a random S-metre offset to every segment (a sharpness check of the
 protocol: 1 cm halves the confirmed count).
@@ -106,15 +107,15 @@ def evaluate_scene(name: str, args, model, lift: LiftConfig) -> dict:
     row = {k: ev[k] for k in ("lines", "visible", "confirmed", "precision")}
     row["near_ray"] = near_ray_fraction(segs, cams)
     row["seconds"] = secs
-    if name == "synthetic":
-        from plloc.synthetic import make_scene
-
-        row.update(synthetic_line_metrics(segs, make_scene(0, (4.0, 5.0, 2.6))))
-    if args.all_views:
+    if args.all_views or name == "synthetic":
         segs_all, cams_all, secs_all = plloc_map(images, rec, names, args.out / f"{name}_all", model, lift)
         row["all_views_lines"] = len(segs_all)
         row["all_views_near_ray"] = near_ray_fraction(segs_all, cams_all)
         row["all_views_seconds"] = secs_all
+        if name == "synthetic":  # exact geometry: LIMAP's metrics on the map of every view
+            from plloc.synthetic import make_scene
+
+            row.update(synthetic_line_metrics(segs_all, make_scene(0, (4.0, 5.0, 2.6))))
     return row
 
 
@@ -139,7 +140,7 @@ def main() -> None:
         )
         if "precision@5mm" in row:
             text += (
-                f"\n{'':<10} length within 1/5/10 mm of the surfaces {row['precision@1mm']:.3f} / "
+                f"\n{'':<10} all views: length within 1/5/10 mm of the surfaces {row['precision@1mm']:.3f} / "
                 f"{row['precision@5mm']:.3f} / {row['precision@10mm']:.3f}  "
                 f"({row['length_m']:.1f} m of lines), "
                 f"edge recall {row['recall']:.3f} ({row['recall_m']:.1f} m)"

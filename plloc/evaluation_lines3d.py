@@ -172,7 +172,8 @@ def near_ray_fraction(
     return near / len(segments)
 
 
-def _point_quad_distance(scene, pts: np.ndarray) -> np.ndarray:
+def surface_distance(scene, pts: np.ndarray) -> np.ndarray:
+    """Exact distance of each point (N x 3) to the nearest quad of a synthetic scene."""
     best = np.full(len(pts), np.inf)
     for q in scene.quads:
         rel = pts - q.origin
@@ -213,7 +214,7 @@ def synthetic_line_metrics(segments: np.ndarray, scene, step: float = 0.005) -> 
             pts.append(s[0] + tt[:, None] * (s[1] - s[0]))
             wts.append(np.full(n, length / n))
         pts, wts = np.concatenate(pts), np.concatenate(wts)
-        dist = _point_quad_distance(scene, pts)
+        dist = surface_distance(scene, pts)
         for mm in (1, 5, 10):
             out[f"precision@{mm}mm"] = float(wts[dist <= mm / 1000].sum() / wts.sum())
         out["length_m"] = float(wts.sum())

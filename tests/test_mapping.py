@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from plloc.datasets.eth3d import accuracy_completeness, read_ply_points, scan_points, scene_paths
+from plloc.evaluation_lines3d import surface_distance
 from plloc.mapping.export import read_tracks, write_obj, write_ply_lines, write_ply_points, write_tracks
 from plloc.mapping.lines3d import LiftConfig, View, lift_lines, track_errors
 from plloc.synthetic import DEFAULT_K, backproject, camera_path, look_at, make_scene, render, write_7scenes
@@ -137,7 +138,14 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
     pts = np.array([p.xyz for p in res.reconstruction.points3D.values()])
     ac = accuracy_completeness(pts, scan_points(tmp_path / "eth3d", "synthetic"))
     assert ac["accuracy@2cm"] >= 95  # the issue's bar on the synthetic ETH3D-style scene
-    for key in ("lines_obj", "lines_ply", "points_ply", "top_view", "lines_h5"):
+    # 3D lines on the true surfaces (LIMAP's line-map precision): >= 90 % of their length within 5 mm
+    from plloc.evaluation_lines3d import synthetic_line_metrics
+
+    lm = synthetic_line_metrics(
+        np.array([t.segment for t in res.line_tracks]), make_scene(0, (4.0, 5.0, 2.6))
+    )
+    assert lm["precision@5mm"] >= 0.9
+    for key in ("lines_obj", "lines_ply", "points_ply", "top_view", "lines_h5", "lines_in_view", "map"):
         assert res.outputs[key].is_file()
     # a rerun resumes from the cached features and matches
     res2 = triangulate_scene(images, ref, tmp_path / "out", model=model, lines=False)
@@ -270,18 +278,6 @@ def test_triangulate_cli_errors(tmp_path):
     assert proc.returncode == 2 and "comma-separated numbers" in proc.stderr
 
 
-def _surface_distance(scene, pts: np.ndarray) -> np.ndarray:
-    """Exact distance of each point to the nearest quad of a synthetic scene."""
-    best = np.full(len(pts), np.inf)
-    for q in scene.quads:
-        rel = pts - q.origin
-        a = np.clip(rel @ q.u / (q.u @ q.u), 0, 1)
-        b = np.clip(rel @ q.v / (q.v @ q.v), 0, 1)
-        closest = q.origin + a[:, None] * q.u + b[:, None] * q.v
-        best = np.minimum(best, np.linalg.norm(pts - closest, axis=1))
-    return best
-
-
 def test_depth_corrected_map_points(tmp_path):
     """Registered depth moves triangulated points onto the true surfaces."""
     import pycolmap
@@ -298,7 +294,7 @@ def test_depth_corrected_map_points(tmp_path):
     for label, depth in (("triangulated", None), ("depth", root / "synth")):
         m = build_map(root, "synth", tmp_path / label, model, depth_dir=depth)
         rec = pycolmap.Reconstruction(str(m / "model"))
-        errs[label] = _surface_distance(make_scene(0), np.array([p.xyz for p in rec.points3D.values()]))
+        errs[label] = surface_distance(make_scene(0), np.array([p.xyz for p in rec.points3D.values()]))
         assert rec.num_points3D() > 200
     # depth PNGs hold millimetres: corrected points sit within ~1 mm of the surfaces
     assert np.median(errs["depth"]) < 0.002 < np.median(errs["triangulated"])
