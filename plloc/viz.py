@@ -37,11 +37,17 @@ def _palette(n: int) -> np.ndarray:
 
 
 def _label(canvas: np.ndarray, lines: list[str], origin=(10, 24)) -> None:
-    """White text with a dark outline (readable on any image)."""
+    """White text on a dark box (readable on any image)."""
     x, y = origin
-    for k, text in enumerate(lines):
-        for col, th in (((0, 0, 0), 4), ((255, 255, 255), 1)):
-            cv2.putText(canvas, text, (x, y + 24 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.6, col, th, cv2.LINE_AA)
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.6
+    for k, text in enumerate(t for t in lines if t):
+        (tw, th), base = cv2.getTextSize(text, font, scale, 1)
+        yy = y + 24 * k
+        x0, y0, x1, y1 = x - 4, yy - th - 4, min(x + tw + 4, canvas.shape[1] - 1), yy + base + 2
+        canvas[max(y0, 0) : y1, max(x0, 0) : x1] = (canvas[max(y0, 0) : y1, max(x0, 0) : x1] * 0.3).astype(
+            np.uint8
+        )
+        cv2.putText(canvas, text, (x, yy), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 def draw_features(

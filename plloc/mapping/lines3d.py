@@ -353,20 +353,34 @@ class _UnionFind:
 
 
 def _bounded(
-    views: list[View], supports, c: np.ndarray, d: np.ndarray, conf: LiftConfig
+    views: list[View], supports, c: np.ndarray, d: np.ndarray, conf: LiftConfig, min_cover: int = 2
 ) -> np.ndarray | None:
-    """Segment of the 3D line c + s d spanning the 10th-90th percentile of the supporting
-    2D endpoints' rays (rays within ``min_ray_angle`` of the line do not bound it)."""
-    s = []
+    """Segment of the 3D line c + s d that at least ``min_cover`` of the supporting images
+    see: each image's supporting 2D segments are back-projected onto the line (their
+    endpoints' rays, except rays within ``min_ray_angle`` of it) and the segment spans
+    the part covered by ``min_cover`` of these intervals. Short fragments that are
+    collinear with the line in each view but lie at different places along it do not
+    stretch it; a line no two views see in common has no segment (None)."""
+    by_image: dict[int, list[float]] = {}
     for img, li in supports:
         v = views[img]
         rays = v.rays(v.lines[li])
         rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-        good = np.abs(rays @ d) < np.cos(np.radians(conf.min_ray_angle))
-        s.extend(_closest_on_line(c, d, v.center, rays[good]))
-    if len(s) < 2:
+        if (np.abs(rays @ d) >= np.cos(np.radians(conf.min_ray_angle))).any():
+            continue
+        by_image.setdefault(img, []).extend(_closest_on_line(c, d, v.center, rays))
+    if len(by_image) < min_cover:
         return None
-    lo, hi = np.percentile(s, [10, 90])
+    iv = np.array([(min(v), max(v)) for v in by_image.values()])
+    events = np.r_[iv[:, 0], iv[:, 1]]
+    delta = np.r_[np.ones(len(iv)), -np.ones(len(iv))]
+    order = np.lexsort((-delta, events))  # at equal positions, openings first
+    cover = np.cumsum(delta[order])
+    pos = events[order]
+    ok = np.flatnonzero(cover >= min_cover)
+    if len(ok) == 0:
+        return None
+    lo, hi = pos[ok[0]], pos[min(ok[-1] + 1, len(pos) - 1)]
     if hi - lo <= 0:
         return None
     return np.stack([c + lo * d, c + hi * d])
@@ -493,7 +507,18 @@ def lift_lines(
 
 
 def _support_ok(view: View, seg: np.ndarray, li: int, conf: LiftConfig) -> bool:
+    """Final check of one support: reprojection distance and angle, at least
+    ``score_overlap`` of the 2D line inside the projected segment, not near-ray."""
     dist, ang, ov = line_reprojection(view, seg[None], view.lines[li][None])
+    if ov[0]:
+        p, _ = view.project(seg)
+        u = p[1] - p[0]
+        plen = max(float(np.linalg.norm(u)), 1e-9)
+        u = u / plen
+        l2 = view.lines[li]
+        t = (l2 - p[0]) @ u
+        inside = min(t.max(), plen) - max(t.min(), 0.0)
+        ov[0] = inside >= conf.score_overlap * max(float(np.linalg.norm(l2[1] - l2[0])), 1e-9)
     d = (seg[1] - seg[0]) / max(np.linalg.norm(seg[1] - seg[0]), 1e-12)
     ray = seg.mean(0) - view.center
     ray /= max(np.linalg.norm(ray), 1e-12)
