@@ -530,6 +530,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:  # a command-line run (not a call from Python): tune the process first
+        from .runtime import reexec_with_hugepages
+
+        reexec_with_hugepages()
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="[plloc %(levelname)s] %(message)s"

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import time
 import warnings
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -68,6 +69,23 @@ class ExtractorConfig:
         return asdict(self)
 
 
+class _Clock:
+    """Milliseconds between calls, into a dict (does nothing without one)."""
+
+    def __init__(self, out: dict | None, device: torch.device):
+        self.out, self.device = out, device
+        self.t = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        if self.out is None:
+            return
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.out[name] = self.out.get(name, 0.0) + (now - self.t) * 1e3
+        self.t = now
+
+
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
     if str(device) == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -106,7 +124,7 @@ class Extractor:
         self.weights_file = weights_file
         self.config = config or ExtractorConfig()
         self.line_config = LineConfig.from_dict(line_options or {})
-        self.net = net.to(self.device).eval()
+        self.net = net.to(self.device).eval().fused()  # BN folded into the convolutions
         self.use_bf16 = self._want_bf16(self.config.precision)
         if self.use_bf16 and self.device.type == "cpu":
             self.net = self.net.to(memory_format=torch.channels_last)
@@ -143,6 +161,7 @@ class Extractor:
         max_keypoints: int | None = None,
         max_lines: int | None = None,
         resize: int | None = None,
+        timings: dict | None = None,
     ) -> Features:
         """Extract keypoints, descriptors, lines and line descriptors from one image.
 
@@ -150,10 +169,12 @@ class Extractor:
             image: H x W x 3 RGB / H x W grey array (uint8, uint16, float in [0, 1]) or a
                 float tensor (H x W, 3 x H x W, 1 x 3 x H x W) in [0, 1].
             max_keypoints, max_lines, resize: override the extractor's config.
+            timings: a dict that receives the milliseconds of each stage (profiling).
 
         Returns:
             ``Features`` in original-image pixels, COLMAP convention.
         """
+        clock = _Clock(timings, self.device)
         c = self.config
         max_keypoints = c.max_keypoints if max_keypoints is None else max_keypoints
         max_lines = c.max_lines if max_lines is None else max_lines
@@ -176,12 +197,15 @@ class Extractor:
         x = rgb[None].to(self.device)
         if self.use_bf16 and self.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)
+        clock("image")
         with self._autocast():
             dense = self.net.forward_dense(x)
         feats = dense.features[0]
         heat = dense.heatmap[0].float()
+        clock("network")
 
         kpts, scores, _ = dkd(heat, max_keypoints, self.nms_radius, c.detection_threshold)
+        clock("dkd")
 
         df = dense.distance_field
         line_conf = replace(self.line_config, min_length=c.min_line_length / max(sx, sy), max_lines=max_lines)
@@ -190,6 +214,7 @@ class Extractor:
             lines, lscores = detect_lines(grey / 255.0, df[0, 0], **line_conf.to_dict())
         else:
             lines, lscores = detect_lines(to_grey_uint8(rgb), **line_conf.to_dict())
+        clock("lines")
         if max_lines == 0:
             lines, lscores = lines[:0], lscores[:0]
         ends = torch.from_numpy(lines.reshape(-1, 2)).to(self.device) - 0.5
@@ -198,9 +223,10 @@ class Extractor:
         # one SDDH pass for keypoints and line endpoints (each point is described alone)
         all_desc = self.net.descriptor_branch(feats, torch.cat([kpts.float(), ends.float()]))
         desc, ldesc = all_desc[: len(kpts)], all_desc[len(kpts) :].view(len(lines), 2, all_desc.shape[1])
+        clock("descriptors")
 
         scale = np.array([sx, sy], np.float32)
-        return Features(
+        out = Features(
             keypoints=((kpts.cpu().numpy() + 0.5) * scale).astype(np.float32),
             keypoint_scores=scores.cpu().numpy().astype(np.float32),
             descriptors=desc.cpu().numpy().astype(np.float32),
@@ -210,6 +236,8 @@ class Extractor:
             image_size=(w0, h0),
             distance_field=None if df is None else df[0, 0].cpu().numpy().astype(np.float32),
         )
+        clock("outputs")
+        return out
 
     def describe(self) -> dict:
         """What produced the features (stored in feature files)."""

@@ -36,6 +36,50 @@ def configure_numba_cache() -> Path:
     return Path(target)
 
 
+def configure_threads() -> None:
+    """OpenMP threads that wait (between parallel regions) sleep instead of spinning
+    (``OMP_WAIT_POLICY=PASSIVE`` unless the user set it): when another process shares the
+    cores, spinning threads slowed plloc's extraction 2x against OpenCV's 1.4x (README,
+    *Extraction*). Takes effect only when set before torch loads its OpenMP runtime."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def hugepages_available() -> bool:
+    """glibc >= 2.35 with transparent huge pages in madvise or always mode."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        name, version = os.confstr("CS_GNU_LIBC_VERSION").split()
+        major, minor = (int(v) for v in version.split(".")[:2])
+        mode = Path("/sys/kernel/mm/transparent_hugepage/enabled").read_text()
+    except (ValueError, OSError, AttributeError):
+        return False
+    return name == "glibc" and (major, minor) >= (2, 35) and ("[madvise]" in mode or "[always]" in mode)
+
+
+def reexec_with_hugepages() -> None:
+    """Restart the current command with glibc's malloc backing large blocks with huge
+    pages (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), once, when available. The network's
+    full-resolution buffers are allocated anew for every image; with 4 KiB pages the page
+    faults cost up to a third of the forward pass (README, *Extraction*). The setting is
+    read by the dynamic loader, so it needs a new process; ``PLLOC_HUGEPAGES=0`` opts out."""
+    if os.environ.get("PLLOC_HUGEPAGES", "1") == "0" or "glibc.malloc.hugetlb" in os.environ.get(
+        "GLIBC_TUNABLES", ""
+    ):
+        return
+    if not hugepages_available() or not getattr(sys, "orig_argv", None):
+        return
+    env = dict(os.environ)
+    env["GLIBC_TUNABLES"] = ":".join(t for t in (env.get("GLIBC_TUNABLES"), "glibc.malloc.hugetlb=1") if t)
+    env["PLLOC_HUGEPAGES"] = "0"  # never loop
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+    except OSError as e:  # keep going without
+        logger.debug("No re-exec with huge pages: %s", e)
+
+
 def numba_cache_is_warm(module_stem: str) -> bool:
     """Whether numba's cache holds compiled code of a plloc module (e.g. ``_lsd_core``)."""
     root = Path(os.environ.get("NUMBA_CACHE_DIR") or cache_dir() / "numba")

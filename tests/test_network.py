@@ -203,3 +203,62 @@ def test_bf16_scores_have_no_plateaus():
     kpts = plloc.load_model(max_keypoints=2048).extract(img).keypoints  # bf16 where supported
     d, _ = cKDTree(kpts).query(kpts, 2)
     assert (d[:, 1] < 1.0).mean() < 0.01  # 28 % before the fix, 0 % after
+
+
+def test_fast_cpu_paths_match_the_reference():
+    """The CPU fast paths (numba NMS, numba bilinear sampling, BN folding, fused conv+ReLU,
+    bf16 SDDH GEMMs) give the outputs of the plain torch ops within a tested tolerance."""
+    import torch.nn.functional as F
+
+    from plloc.models import upal as U
+    from plloc.models.weights import load_network
+
+    # DKD: the same keypoints, also on plateaus and next to the border
+    for seed in range(4):
+        g = torch.Generator().manual_seed(seed)
+        heat = F.avg_pool2d(torch.rand(1, 1, 240, 320, generator=g), 5, 1, 2)[0] ** 4
+        heat[0, 50:53, 60:63] = 0.9
+        heat[0, :4, :4] = 1.0
+        with torch.inference_mode():
+            a, sa, _ = U.dkd(heat, 300, 3)
+            b, sb, _ = U.dkd(heat, 300, 3, fast_nms=False)
+        assert len(a) == len(b) == 300
+        order = lambda k: np.lexsort((k[:, 1].numpy(), k[:, 0].numpy()))  # noqa: E731 (ties: any order)
+        assert torch.equal(a[order(a)], b[order(b)]) and torch.equal(sa.sort().values, sb.sort().values)
+    # bilinear sampling (fp32 and bf16 maps), inside, on and beyond the border
+    feats = F.normalize(torch.randn(1, 32, 40, 50), dim=1).contiguous(memory_format=torch.channels_last)
+    pts = torch.rand(500, 2) * torch.tensor([52.0, 42.0]) - 1.0
+    for f in (feats, feats.bfloat16()):
+        hwc = U._hwc(f[0])
+        with torch.inference_mode():
+            fast = U._bilinear_gather(hwc, 40, 50, pts)
+        with torch.enable_grad():
+            ref = U._bilinear_gather(hwc, 40, 50, pts)
+        assert torch.allclose(fast, ref, atol=1e-6)
+    # BN folding + fused conv/ReLU: equal in fp32; in bf16 no further from fp32 than before
+    net, _, _ = load_network(None)
+    net = net.eval()
+    fused = net.fused()
+    x = torch.rand(1, 3, 96, 128)
+    with torch.inference_mode():
+        ref, out = net.forward_dense(x), fused.forward_dense(x)
+        for k in ("heatmap", "features", "distance_field"):
+            assert torch.allclose(getattr(ref, k).float(), getattr(out, k).float(), atol=2e-4), k
+        xc = x.contiguous(memory_format=torch.channels_last)
+        n_cl, f_cl = net.to(memory_format=torch.channels_last), fused.to(memory_format=torch.channels_last)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            slow_bf, fast_bf = n_cl.forward_dense(xc), f_cl.forward_dense(xc)
+    e_slow = (slow_bf.distance_field - ref.distance_field).abs().flatten().quantile(0.99)
+    e_fast = (fast_bf.distance_field - ref.distance_field).abs().flatten().quantile(0.99)
+    assert e_fast <= 1.5 * e_slow + 0.05
+    # SDDH in bf16 GEMMs: descriptors within 1e-3 cosine of fp32 GEMMs on the same map
+    fmap = fast_bf.features[0]
+    kp = torch.rand(200, 2) * torch.tensor([127.0, 95.0])
+    with torch.inference_mode():
+        d_bf = fused.descriptor_branch(fmap, kp)
+        U.SDDH_BF16_GEMM = False
+        try:
+            d_32 = fused.descriptor_branch(fmap, kp)
+        finally:
+            U.SDDH_BF16_GEMM = True
+    assert (d_bf * d_32).sum(1).min() > 0.995 and (d_bf * d_32).sum(1).median() > 0.999

@@ -52,3 +52,35 @@ def best_agreeing(q0, q1, q_angle, sorted_angle, order, seg, length, tol, max_di
                     bdist[i] = md
                     best[i] = li
     return best, bdist
+
+
+@njit(cache=True, nogil=True)
+def points_near_segments(segs, xy, max_dist):
+    """CSR (offsets L+1, indices) of the points within ``max_dist`` px of each segment,
+    inside its extent (the projection onto the segment falls between its endpoints)."""
+    nl, npt = segs.shape[0], xy.shape[0]
+    counts = np.zeros(nl + 1, np.int64)
+    idx = np.empty(0, np.int64)
+    hits = []
+    for li in range(nl):
+        ax, ay = segs[li, 0, 0], segs[li, 0, 1]
+        dx, dy = segs[li, 1, 0] - ax, segs[li, 1, 1] - ay
+        ln = math.sqrt(dx * dx + dy * dy)
+        if ln < 1e-9:
+            continue
+        ux, uy = dx / ln, dy / ln
+        for p in range(npt):
+            rx, ry = xy[p, 0] - ax, xy[p, 1] - ay
+            t = rx * ux + ry * uy
+            if t < 0 or t > ln:
+                continue
+            if abs(rx * uy - ry * ux) <= max_dist:
+                hits.append((li, p))
+                counts[li + 1] += 1
+    offsets = np.cumsum(counts)
+    idx = np.empty(len(hits), np.int64)
+    fill = offsets[:-1].copy()
+    for li, p in hits:
+        idx[fill[li]] = p
+        fill[li] += 1
+    return offsets, idx

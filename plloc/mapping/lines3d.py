@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import check_range
-from ._lines3d_core import best_agreeing
+from ._lines3d_core import best_agreeing, points_near_segments
 
 
 @dataclass
@@ -65,8 +65,19 @@ class View:
 
     def rays(self, pts: np.ndarray) -> np.ndarray:
         """World directions of the rays through pixels (N x 2)."""
-        h = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(self.K).T
-        return h @ self.R  # R^T h
+        pts = np.asarray(pts, np.float64).reshape(-1, 2)
+        M = np.linalg.inv(self.K).T @ self.R  # pixel (homogeneous) -> world direction
+        return pts @ M[:2] + M[2]
+
+    def line_rays(self) -> np.ndarray:
+        """Unit world rays through the endpoints of every 2D line (L x 2 x 3), cached."""
+        cache = self.__dict__.get("_line_rays")
+        if cache is None or cache[0] is not self.lines:
+            r = self.rays(self.lines.reshape(-1, 2))
+            r /= np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-12)
+            cache = (self.lines, r.reshape(-1, 2, 3))
+            self.__dict__["_line_rays"] = cache
+        return cache[1]
 
     def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (N x 2) and depths (N) of world points."""
@@ -200,8 +211,7 @@ def _fit_line(
 
 
 def _closest_on_line(c: np.ndarray, d: np.ndarray, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """Parameter s along the 3D line c + s d of its closest points to rays (origin, dirs)."""
-    dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    """Parameter s along the 3D line c + s d of its closest points to rays (origin, unit dirs)."""
     w0 = c - origin
     b = dirs @ d
     dd = w0 @ d
@@ -221,15 +231,16 @@ def point_guided_proposals(
     segs = view.lines
     if len(xy) < min_points or len(segs) == 0:
         return out
-    near = points_on_lines(segs, xy, max_dist)
-    for li in np.flatnonzero(near.sum(1) >= min_points):
-        P = X[near[li]]
+    off, idx = points_near_segments(
+        np.ascontiguousarray(segs, np.float64), np.ascontiguousarray(xy, np.float64), max_dist
+    )
+    for li in np.flatnonzero(np.diff(off) >= min_points):
+        P = X[idx[off[li] : off[li + 1]]]
         c, dirn = _fit_line(P)
         r = np.linalg.norm(np.cross(P - c, dirn), axis=1)
         if np.median(r) > 0.01 * max(np.ptp(P @ dirn), 1e-9) + 1e-3:
             continue  # not collinear in 3D (points of different surfaces)
-        rays = view.rays(segs[li])
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        rays = view.line_rays()[li]
         if (np.abs(rays @ dirn) > np.cos(np.radians(conf.min_ray_angle))).any():
             continue
         s = _closest_on_line(c, dirn, view.center, rays)
@@ -361,17 +372,21 @@ def _bounded(
     the part covered by ``min_cover`` of these intervals. Short fragments that are
     collinear with the line in each view but lie at different places along it do not
     stretch it; a line no two views see in common has no segment (None)."""
-    by_image: dict[int, list[float]] = {}
+    cmax = np.cos(np.radians(conf.min_ray_angle))
+    spans: dict[int, tuple[float, float]] = {}
     for img, li in supports:
         v = views[img]
-        rays = v.rays(v.lines[li])
-        rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-        if (np.abs(rays @ d) >= np.cos(np.radians(conf.min_ray_angle))).any():
+        rays = v.line_rays()[li]
+        if (np.abs(rays @ d) >= cmax).any():
             continue
-        by_image.setdefault(img, []).extend(_closest_on_line(c, d, v.center, rays))
-    if len(by_image) < min_cover:
+        s0, s1 = _closest_on_line(c, d, v.center, rays)
+        lo, hi = (s0, s1) if s0 <= s1 else (s1, s0)
+        if img in spans:
+            lo, hi = min(lo, spans[img][0]), max(hi, spans[img][1])
+        spans[img] = (lo, hi)
+    if len(spans) < min_cover:
         return None
-    iv = np.array([(min(v), max(v)) for v in by_image.values()])
+    iv = np.array(list(spans.values()))
     events = np.r_[iv[:, 0], iv[:, 1]]
     delta = np.r_[np.ones(len(iv)), -np.ones(len(iv))]
     order = np.lexsort((-delta, events))  # at equal positions, openings first
@@ -496,13 +511,55 @@ def lift_lines(
             d2 = (seg[1] - seg[0]) / max(np.linalg.norm(seg[1] - seg[0]), 1e-12)
             b = _bounded(views, tracks[k].supports, seg[0], d2, conf)
             tracks[k] = LineTrack(tracks[k].segment if b is None else b, tracks[k].supports)
+    ok = _supports_ok(views, tracks, conf)
     out = []
-    for tr in tracks:
+    for tr, keep in zip(tracks, ok, strict=True):
         seg = tr.segment
-        sup = [s for s in tr.supports if _support_ok(views[s[0]], seg, s[1], conf)]
+        sup = [s for s, k in zip(tr.supports, keep, strict=True) if k]
         if len({i for i, _ in sup}) < conf.min_views or np.linalg.norm(seg[1] - seg[0]) <= conf.min_length_3d:
             continue
         out.append(LineTrack(seg, sup))
+    return out
+
+
+def _supports_ok(views: list[View], tracks: list[LineTrack], conf: LiftConfig) -> list[np.ndarray]:
+    """``_support_ok`` for every support of every track, batched per view."""
+    rows = [(k, i, li) for k, t in enumerate(tracks) for i, li in t.supports]
+    if not rows:
+        return [np.zeros(0, bool) for _ in tracks]
+    r = np.array(rows, np.int64)
+    segs = np.array([t.segment for t in tracks]).reshape(-1, 2, 3)
+    good = np.zeros(len(r), bool)
+    cos_sharp = np.cos(np.radians(conf.min_view_angle))
+    for i in np.unique(r[:, 1]):
+        sel = np.flatnonzero(r[:, 1] == i)
+        v = views[i]
+        seg, l2 = segs[r[sel, 0]], v.lines[r[sel, 2]]
+        dist, ang, ov = line_reprojection(v, seg, l2)
+        p, _ = v.project(seg.reshape(-1, 3))
+        p = p.reshape(-1, 2, 2)
+        u = p[:, 1] - p[:, 0]
+        plen = np.maximum(np.linalg.norm(u, axis=1), 1e-9)
+        u = u / plen[:, None]
+        t = ((l2 - p[:, :1]) * u[:, None]).sum(-1)
+        inside = np.minimum(t.max(1), plen) - np.maximum(t.min(1), 0.0)
+        llen = np.maximum(np.linalg.norm(l2[:, 1] - l2[:, 0], axis=1), 1e-9)
+        d = seg[:, 1] - seg[:, 0]
+        d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+        ray = seg.mean(1) - v.center
+        ray = ray / np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+        sharp = np.abs((d * ray).sum(1)) < cos_sharp
+        good[sel] = (
+            (dist <= conf.max_reproj)
+            & (ang <= conf.max_angle)
+            & ov
+            & (inside >= conf.score_overlap * llen)
+            & sharp
+        )
+    out, start = [], 0
+    for t in tracks:
+        out.append(good[start : start + len(t.supports)])
+        start += len(t.supports)
     return out
 
 

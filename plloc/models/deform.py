@@ -52,6 +52,7 @@ class DeformConv3x3(nn.Module):
         super().__init__()
         self.offset_conv = nn.Conv2d(in_channels, 18, 3, padding=1, bias=True)
         self.regular_conv = nn.Conv2d(in_channels, out_channels, 3, padding=1, bias=False)
+        self.folded_bias: torch.Tensor | None = None  # set by fold_bn (inference only)
         nn.init.zeros_(self.offset_conv.weight)
         nn.init.zeros_(self.offset_conv.bias)
 
@@ -59,4 +60,13 @@ class DeformConv3x3(nn.Module):
         h, w = x.shape[-2:]
         max_offset = max(h, w) / 4.0
         offset = self.offset_conv(x).clamp(-max_offset, max_offset)
-        return deform_conv3x3(x, offset, self.regular_conv.weight)
+        out = deform_conv3x3(x, offset, self.regular_conv.weight)
+        if self.folded_bias is not None:
+            out = out + self.folded_bias.view(1, -1, 1, 1).to(out.dtype)
+        return out
+
+    def fold_bn(self, bn: nn.BatchNorm2d) -> None:
+        """Fold a following BatchNorm (eval statistics) into the weights and a bias."""
+        scale = bn.weight.data / torch.sqrt(bn.running_var + bn.eps)
+        self.regular_conv.weight.data = self.regular_conv.weight.data * scale.view(-1, 1, 1, 1)
+        self.folded_bias = (bn.bias.data - bn.running_mean * scale).clone()

@@ -11,17 +11,71 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from .deform import DeformConv3x3
 
-DF_RADIUS = 5.0  # r: the distance field is predicted in (0, r] pixels
+DF_RADIUS = 5.0
+# SDDH's GEMMs in bf16 when the feature map is bf16 (CPU inference)
+SDDH_BF16_GEMM = True  # r: the distance field is predicted in (0, r] pixels
 
 
 def _c3(cin: int, cout: int, bias: bool = False) -> nn.Conv2d:
     return nn.Conv2d(cin, cout, 3, padding=1, bias=bias)
+
+
+def _selu(x: torch.Tensor) -> torch.Tensor:
+    """SELU, in place when no gradient is recorded: at full resolution every new buffer
+    costs page faults on a CPU, more than the activation itself."""
+    return torch.selu_(x) if not torch.is_grad_enabled() else F.selu(x)
+
+
+_POINTWISE: dict = {}
+
+
+def _pointwise_conv_ok(dtype: torch.dtype) -> bool:
+    """Whether oneDNN's fused convolution + ReLU (``torch.ops.mkldnn._convolution_pointwise``,
+    an internal op) runs here and equals conv2d + relu; checked once per dtype."""
+    if dtype not in _POINTWISE:
+        ok = False
+        try:
+            g = torch.Generator().manual_seed(0)
+            x = torch.randn(1, 4, 6, 7, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+            w = torch.randn(3, 4, 3, 3, generator=g).to(dtype)
+            b = torch.randn(3, generator=g).to(dtype)
+            fused = torch.ops.mkldnn._convolution_pointwise(
+                x, w, b, [1, 1], [1, 1], [1, 1], 1, "relu", [], ""
+            )
+            ref = F.relu(F.conv2d(x.float(), w.float(), b.float(), padding=1))
+            tol = (0.03 if dtype == torch.bfloat16 else 1e-4) * float(ref.abs().max())
+            ok = bool((fused.float() - ref).abs().max() <= tol)
+        except (AttributeError, RuntimeError, NotImplementedError):
+            ok = False
+        _POINTWISE[dtype] = ok
+    return _POINTWISE[dtype]
+
+
+def _conv_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, padding: int) -> torch.Tensor:
+    """relu(conv2d(x)) (stride 1) as one oneDNN call, in x's dtype."""
+    w = weight.to(x.dtype)
+    b = bias.to(x.dtype)
+    p = [padding, padding]
+    return torch.ops.mkldnn._convolution_pointwise(x, w, b, p, [1, 1], [1, 1], 1, "relu", [], "")
+
+
+def fold_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> nn.Conv2d:
+    """A convolution equal to bn(conv(x)) in eval mode (BN statistics folded in)."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    fused = nn.Conv2d(
+        conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding, bias=True
+    )
+    fused.weight.data = conv.weight.data * scale.view(-1, 1, 1, 1)
+    bias = conv.bias.data if conv.bias is not None else torch.zeros_like(bn.running_mean)
+    fused.bias.data = (bias - bn.running_mean) * scale + bn.bias
+    return fused.to(conv.weight.device)
 
 
 class ConvBlock(nn.Module):
@@ -31,8 +85,12 @@ class ConvBlock(nn.Module):
         self.conv2, self.bn2 = _c3(cout, cout), nn.BatchNorm2d(cout)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.selu(self.bn1(self.conv1(x)))
-        return F.selu(self.bn2(self.conv2(x)))
+        x = _selu(self.bn1(self.conv1(x)))
+        return _selu(self.bn2(self.conv2(x)))
+
+    def fold(self) -> None:
+        self.conv1, self.bn1 = fold_bn(self.conv1, self.bn1), nn.Identity()
+        self.conv2, self.bn2 = fold_bn(self.conv2, self.bn2), nn.Identity()
 
 
 class ResBlock(nn.Module):
@@ -44,9 +102,18 @@ class ResBlock(nn.Module):
         self.downsample = nn.Conv2d(cin, cout, 1, bias=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        out = F.selu(self.bn1(self.conv1(x)))
+        out = _selu(self.bn1(self.conv1(x)))
         out = self.bn2(self.conv2(out))
-        return F.selu(out + self.downsample(x))
+        return _selu(out + self.downsample(x))
+
+    def fold(self) -> None:
+        for conv, bn in (("conv1", "bn1"), ("conv2", "bn2")):
+            c, b = getattr(self, conv), getattr(self, bn)
+            if isinstance(c, DeformConv3x3):
+                c.fold_bn(b)
+            else:
+                setattr(self, conv, fold_bn(c, b))
+            setattr(self, bn, nn.Identity())
 
 
 class Encoder(nn.Module):
@@ -76,10 +143,10 @@ class Encoder(nn.Module):
 
         return torch.cat(
             [
-                F.selu(self.conv1(x1)),
-                up(F.selu(self.conv2(x2))),
-                up(F.selu(self.conv3(x3))),
-                up(F.selu(self.conv4(x4))),
+                _selu(self.conv1(x1)),
+                up(_selu(self.conv2(x2))),
+                up(_selu(self.conv3(x3))),
+                up(_selu(self.conv4(x4))),
             ],
             dim=1,
         )
@@ -131,6 +198,14 @@ def _hwc(feats: torch.Tensor) -> torch.Tensor:
 
 
 def _bilinear_gather(hwc: torch.Tensor, h: int, w: int, points: torch.Tensor) -> torch.Tensor:
+    fast = hwc.device.type == "cpu" and hwc.dtype in (torch.float32, torch.bfloat16)
+    if fast and not torch.is_grad_enabled():
+        from ._sample_core import bilinear_rows  # same values, one read per element
+
+        table = hwc.contiguous()
+        bf16 = table.dtype == torch.bfloat16
+        arr = table.view(torch.int16).numpy().view(np.uint16) if bf16 else table.numpy()
+        return torch.from_numpy(bilinear_rows(arr, h, w, points.detach().float().numpy(), bf16))
     c = hwc.shape[1]
     x, y = points[:, 0].float(), points[:, 1].float()
     x0, y0 = x.floor(), y.floor()
@@ -189,9 +264,24 @@ class SDDH(nn.Module):
         offset = offset.view(n, 2, self.num_samples).permute(0, 2, 1).float()  # N x M x (dx, dy)
         pos = (p[:, None, :] + offset).reshape(n * self.num_samples, 2)
         sampled = _bilinear_gather(hwc, h, w, pos)  # (N*M) x C
-        # sf_conv (1x1) and the aggregation einsum "ncm,mcd->nd" as two GEMMs
-        sampled = F.selu(sampled @ self.sf_conv.weight.view(c, c).float().T)
-        desc = sampled.view(n, self.num_samples * c) @ self.agg_weights.float().reshape(-1, c)
+        # sf_conv (1x1) and the aggregation einsum "ncm,mcd->nd" as two GEMMs; in bf16
+        # when the map is bf16 (5x faster on AMX CPUs; descriptors within ~1e-3 cosine)
+        wt = self.sf_conv.weight.view(c, c).T
+        agg = self.agg_weights.reshape(-1, c)
+        if (
+            SDDH_BF16_GEMM
+            and feats.dtype == torch.bfloat16
+            and sampled.device.type == "cpu"
+            and not torch.is_grad_enabled()
+        ):
+            from ._sample_core import to_bf16_bits
+
+            sampled = torch.from_numpy(to_bf16_bits(sampled.numpy()).view(np.int16)).view(torch.bfloat16)
+            wt, agg = wt.to(torch.bfloat16), agg.to(torch.bfloat16)
+        else:
+            wt, agg = wt.float(), agg.float()
+        sampled = _selu(sampled @ wt)
+        desc = sampled.view(n, self.num_samples * c) @ agg
         return F.normalize(desc.float(), p=2, dim=1)
 
 
@@ -207,6 +297,69 @@ class DistanceFieldBranch(nn.Sequential):
             nn.Conv2d(64, 1, 1, bias=True),
             nn.ReLU(),
         )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled():
+            return super().forward(x)
+        if (
+            getattr(self, "_fused", None) is not None
+            and x.device.type == "cpu"
+            and _pointwise_conv_ok(x.dtype)
+        ):
+            return self._forward_fused(x)
+        # inference: the same layers with in-place activations and affine BN (fewer
+        # full-resolution buffers); a BN folded into the 1x1 conv (``fold``) is an Identity
+        for layer in self:
+            if isinstance(layer, nn.ReLU):
+                x = torch.relu_(x)
+            elif isinstance(layer, nn.BatchNorm2d):
+                scale = layer.weight / torch.sqrt(layer.running_var + layer.eps)
+                shift = layer.bias - layer.running_mean * scale
+                x = x.mul_(scale.view(1, -1, 1, 1).to(x.dtype)).add_(shift.view(1, -1, 1, 1).to(x.dtype))
+            else:
+                x = layer(x)
+        return x
+
+    def fold(self) -> None:
+        """Fold the BN that feeds the 1x1 output conv into it (exact: no padding there).
+        The first BN feeds a zero-padded 3x3 conv, so folding it would change the border."""
+        bn, conv = self[5], self[6]
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        shift = bn.bias - bn.running_mean * scale
+        w = conv.weight.data.view(conv.out_channels, -1)
+        conv.bias.data = conv.bias.data + w @ shift
+        conv.weight.data = (w * scale[None]).view_as(conv.weight)
+        self[5] = nn.Identity()
+        # CPU fast path: BN1 folded into conv2 too (its zero padding restored on the border
+        # rows and columns, recomputed exactly) and every ReLU fused into its convolution
+        bn1, conv2 = self[2], self[3]
+        a1 = bn1.weight / torch.sqrt(bn1.running_var + bn1.eps)
+        s1 = bn1.bias - bn1.running_mean * a1
+        w2f = conv2.weight.data * a1.view(1, -1, 1, 1)
+        b2f = conv2.bias.data + (conv2.weight.data * s1.view(1, -1, 1, 1)).sum((1, 2, 3))
+        self._fused = {"w2f": w2f.detach(), "b2f": b2f.detach(), "a1": a1.detach(), "s1": s1.detach()}
+
+    def _forward_fused(self, x: torch.Tensor) -> torch.Tensor:
+        f = self._fused
+        dt = x.dtype
+        conv1, conv2, conv3 = self[0], self[3], self[6]
+        y = _conv_relu(x, conv1.weight, conv1.bias, 1)
+        z = _conv_relu(y, f["w2f"], f["b2f"], 1)
+        # border rows/columns: conv2 saw zeros there after BN1, not BN1(0): recompute them
+        a1, s1 = f["a1"].view(1, -1, 1, 1).to(dt), f["s1"].view(1, -1, 1, 1).to(dt)
+        w2, b2 = conv2.weight.to(dt), conv2.bias.to(dt)
+        for sl, take in (
+            ((slice(None), slice(None), slice(0, 2), slice(None)), (slice(None), slice(None), slice(0, 1))),
+            (
+                (slice(None), slice(None), slice(-2, None), slice(None)),
+                (slice(None), slice(None), slice(-1, None)),
+            ),
+            ((slice(None), slice(None), slice(None), slice(0, 2)), (Ellipsis, slice(0, 1))),
+            ((slice(None), slice(None), slice(None), slice(-2, None)), (Ellipsis, slice(-1, None))),
+        ):
+            exact = torch.relu_(F.conv2d(y[sl] * a1 + s1, w2, b2, padding=1))
+            z[sl][take] = exact[take]
+        return _conv_relu(z, conv3.weight, conv3.bias, 0)
 
 
 @dataclass
@@ -242,6 +395,21 @@ class UPAL(nn.Module):
     def has_distance_field(self) -> bool:
         return self.distance_field_branch is not None
 
+    def fused(self) -> UPAL:
+        """A copy for inference with every BatchNorm that follows a convolution folded into
+        it (eval statistics; same outputs up to rounding). Not for training."""
+        import copy
+
+        net = copy.deepcopy(self).eval()
+        for block in (net.encoder_backbone.block1, net.encoder_backbone.block2,
+                      net.encoder_backbone.block3, net.encoder_backbone.block4):  # fmt: skip
+            block.fold()
+        if net.distance_field_branch is not None:
+            net.distance_field_branch.fold()
+        for p in net.parameters():
+            p.requires_grad_(False)
+        return net
+
     def forward_dense(self, image: torch.Tensor) -> DenseOutput:
         """Run the encoder and dense heads.
 
@@ -260,7 +428,11 @@ class UPAL(nn.Module):
         crop = (slice(None), slice(None), slice(top, top + h), slice(left, left + w))
         # Fn stays in the compute dtype and memory layout: converting the 128-channel
         # full-resolution map costs more than the whole encoder on a CPU.
-        fn = F.normalize(feats[crop], p=2, dim=1)
+        if torch.is_grad_enabled():
+            fn = F.normalize(feats[crop], p=2, dim=1)
+        else:  # the same values, divided in place (feats is not used again)
+            fn = feats[crop]
+            fn = fn.div_(torch.linalg.vector_norm(fn, dim=1, keepdim=True).clamp_min_(1e-12))
         heat = heat[crop].float()
         df = None
         if self.distance_field_branch is not None:
@@ -294,14 +466,22 @@ def dkd(
     radius: int = 3,
     threshold: float = 0.0,
     temperature: float = 0.1,
+    fast_nms: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Differentiable keypoint detection on one heatmap (1 x H x W).
 
     Returns keypoints N x 2 (x, y, integer pixel centres), scores N, dispersity N,
-    sorted by decreasing NMS score.
+    sorted by decreasing NMS score. ``fast_nms``: on a CPU, the numba NMS that gives the
+    same top keypoints (``_nms_core.topk_nms``); False runs ``simple_nms``.
     """
     _, h, w = heatmap.shape
-    nms = simple_nms(heatmap[None].detach(), radius)[0, 0]
+    if heatmap.device.type == "cpu" and fast_nms:
+        from ._nms_core import topk_nms  # the same top-k maxima, several times faster here
+
+        h32 = heatmap[0].detach().float().contiguous().numpy()
+        nms = torch.from_numpy(topk_nms(h32, radius, max_keypoints, radius))
+    else:
+        nms = simple_nms(heatmap[None].detach(), radius)[0, 0]
     nms[:radius], nms[h - radius :] = 0, 0
     nms[:, :radius], nms[:, w - radius :] = 0, 0
     flat = nms.reshape(-1)

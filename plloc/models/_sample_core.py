@@ -1,0 +1,95 @@
+"""Numba kernel of SDDH's bilinear sampling on the CPU.
+
+``bilinear_rows(table, h, w, points)`` equals ``upal._bilinear_gather``: bilinear
+interpolation of an (H*W) x C row table (a channels-last feature map) at N x 2 (x, y)
+integer-centre positions, zero outside the map, accumulated in float32. The torch version
+gathers four N x C corner blocks, converts and weights them (seven N x C temporaries);
+this one reads each value once. bf16 tables are passed as their uint16 bits.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import config, get_thread_id, njit, prange
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _bilinear_f32(table, h, w, pts, out):
+    n, c = out.shape
+    for p in prange(n):
+        x, y = pts[p, 0], pts[p, 1]
+        x0, y0 = math.floor(x), math.floor(y)
+        for k in range(c):
+            out[p, k] = 0.0
+        for dy in range(2):
+            yi = y0 + dy
+            if yi < 0 or yi > h - 1:
+                continue
+            wy = 1.0 - abs(y - yi)
+            for dx in range(2):
+                xi = x0 + dx
+                if xi < 0 or xi > w - 1:
+                    continue
+                wgt = np.float32(wy * (1.0 - abs(x - xi)))
+                row = int(yi) * w + int(xi)
+                for k in range(c):
+                    out[p, k] += wgt * table[row, k]
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _bilinear_bf16(table, h, w, pts, out, bits_all, vals_all):
+    n, c = out.shape
+    for p in prange(n):
+        tid = get_thread_id()
+        bits = bits_all[tid]  # per-thread scratch: uint32 bits and their float32 view
+        vals = vals_all[tid]
+        x, y = pts[p, 0], pts[p, 1]
+        x0, y0 = math.floor(x), math.floor(y)
+        for k in range(c):
+            out[p, k] = 0.0
+        for dy in range(2):
+            yi = y0 + dy
+            if yi < 0 or yi > h - 1:
+                continue
+            wy = 1.0 - abs(y - yi)
+            for dx in range(2):
+                xi = x0 + dx
+                if xi < 0 or xi > w - 1:
+                    continue
+                wgt = np.float32(wy * (1.0 - abs(x - xi)))
+                row = int(yi) * w + int(xi)
+                for k in range(c):
+                    bits[k] = np.uint32(table[row, k]) << 16  # bf16 -> fp32: the high half
+                for k in range(c):
+                    out[p, k] += wgt * vals[k]
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _to_bf16_bits(x, out):
+    """float32 -> bf16 bits (round to nearest even), as uint16."""
+    flat = x.ravel()
+    o = out.ravel()
+    u = flat.view(np.uint32)
+    for i in prange(flat.size):
+        b = u[i]
+        o[i] = np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
+
+def to_bf16_bits(x: np.ndarray) -> np.ndarray:
+    out = np.empty(x.shape, np.uint16)
+    _to_bf16_bits(np.ascontiguousarray(x, np.float32), out)
+    return out
+
+
+def bilinear_rows(table: np.ndarray, h: int, w: int, pts: np.ndarray, bf16: bool) -> np.ndarray:
+    """N x C float32 bilinear samples of an (H*W) x C table (float32, or bf16 as uint16)."""
+    out = np.empty((len(pts), table.shape[1]), np.float32)
+    pts = np.ascontiguousarray(pts, np.float32)
+    if bf16:
+        bits = np.empty((config.NUMBA_NUM_THREADS, table.shape[1]), np.uint32)
+        _bilinear_bf16(table, h, w, pts, out, bits, bits.view(np.float32))
+    else:
+        _bilinear_f32(table, h, w, pts, out)
+    return out
