@@ -209,6 +209,8 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
         match_config=_match_config(args, exclude=("guided",)),
         overwrite=args.overwrite,
         image_names=names,
+        features=args.features,
+        matches=args.matches,
     )
     _print_mapping(res)
     return 0
@@ -325,6 +327,66 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     ok = sum(r.ok for r in res.values())
     print(f"{ok}/{len(res)} queries localized; poses in {out}, status in {out}.status")
     return 0
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from .interop import hloc
+
+    if (args.to is None) == (args.from_ is None):
+        raise ValueError("Give exactly one of --to hloc or --from hloc.")
+    kind = _file_kind(args.input, hloc=args.from_ is not None)
+    if args.to:
+        if kind == "features":
+            out = hloc.export_features(args.input, args.output, as_half=args.as_half)
+        else:
+            if not args.features:
+                raise ValueError(
+                    "Converting matches needs --features FEATURES.h5 (the file they were matched from)."
+                )
+            out = hloc.export_matches(args.input, args.features, args.output)
+    elif kind == "features":
+        out = hloc.import_features(args.input, args.output, lines_from=args.lines)
+    else:
+        if not (args.features and args.pairs):
+            raise ValueError(
+                "Importing hloc matches needs --features (the converted features) and --pairs PAIRS.txt."
+            )
+        from .pairs import read_pairs
+
+        out = hloc.import_matches(
+            args.input,
+            args.features,
+            read_pairs(args.pairs),
+            args.output,
+            line_matches_from=args.line_matches,
+        )
+    print(f"{kind.capitalize()} written to {out}")
+    return 0
+
+
+def _file_kind(path, hloc: bool) -> str:
+    """'features' or 'matches' for a plloc or hloc h5 file (by its datasets)."""
+    import h5py
+
+    from .io import open_h5
+
+    with open_h5(path) as h5:
+        found = []
+
+        def visit(name, obj):
+            if isinstance(obj, h5py.Dataset):
+                found.append(name.rsplit("/", 1)[-1])
+                return len(found) > 50 or None
+
+        h5.visititems(visit)
+    names = set(found)
+    if {"matches0"} & names or {"point_matches"} & names:
+        return "matches"
+    if "keypoints" in names:
+        return "features"
+    raise ValueError(
+        f"{path} is neither a features nor a matches file ({'hloc' if hloc else 'plloc'} layout)."
+    )
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -461,6 +523,14 @@ def build_parser() -> argparse.ArgumentParser:
         "-o", "--output", default=None, help="map folder (default with --dataset: outputs/eth3d/SCENE)"
     )
     p.add_argument("--overwrite", action="store_true", help="recompute the cached features and matches")
+    p.add_argument(
+        "--features",
+        default=None,
+        help="use this features.h5 (e.g. from `plloc convert --from hloc`), no extraction",
+    )
+    p.add_argument(
+        "--matches", default=None, help="use this matches.h5 (with --features); its pairs are mapped"
+    )
     add_arguments(p, TriangulationConfig, title="mapping")
     _model_flags(p)
     _match_flags(p, exclude=("guided",))  # --guided is the pose-guided point matching here
@@ -502,6 +572,26 @@ def build_parser() -> argparse.ArgumentParser:
     add_arguments(p, LocalizationConfig, title="localization")
     _model_flags(p)
     p.set_defaults(func=_cmd_localize)
+
+    p = cmd("convert", "convert features / matches between plloc's and hloc's h5 layouts")
+    p.add_argument("input", help="features.h5 or matches.h5 (plloc's with --to, hloc's with --from)")
+    p.add_argument("-o", "--output", required=True, help="file to write")
+    p.add_argument("--to", choices=["hloc"], default=None, help="write hloc's layout")
+    p.add_argument("--from", dest="from_", choices=["hloc"], default=None, help="read hloc's layout")
+    p.add_argument(
+        "--features", default=None, help="matches: the features file they belong to (plloc layout)"
+    )
+    p.add_argument(
+        "--lines", default=None, help="--from hloc features: take the lines from this plloc features.h5"
+    )
+    p.add_argument(
+        "--line-matches",
+        default=None,
+        help="--from hloc matches: take line matches from this plloc matches.h5",
+    )
+    p.add_argument("--pairs", default=None, help="--from hloc matches: the pairs to import")
+    p.add_argument("--as-half", action="store_true", help="--to hloc features: float16, as hloc's as_half")
+    p.set_defaults(func=_cmd_convert)
 
     p = cmd("demo", "synthetic scene -> point+line map -> localization table (no download)")
     p.add_argument("-o", "--output", default="plloc_demo", help="output folder")

@@ -192,6 +192,8 @@ def triangulate_scene(
     depth=None,
     overwrite: bool = False,
     image_names: list[str] | None = None,
+    features: str | Path | None = None,
+    matches: str | Path | None = None,
     **options,
 ) -> TriangulationResult:
     """Triangulate the points of ``images`` with the cameras and poses of ``reference``.
@@ -211,6 +213,9 @@ def triangulate_scene(
             (``plloc.mapping.depth.correct_points_with_depth``).
         overwrite: recompute the cached features and matches.
         image_names: map only these images of the reference model.
+        features, matches: use these stage files (e.g. converted from hloc with
+            ``plloc convert --from hloc``) instead of extracting and matching; with
+            ``matches``, the pairs are the ones it holds.
     """
     conf = config or TriangulationConfig.from_dict(options)
     if config is not None and options:
@@ -221,8 +226,11 @@ def triangulate_scene(
     if image_names is not None:
         rec = subset_model(rec, image_names, reference)
     names = check_image_names(rec, images)
-    model = model or load_model(max_keypoints=2048)
-    feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
+    if features is None:
+        model = model or load_model(max_keypoints=2048)
+        feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
+    else:
+        feats = Path(features)
     with FeatureFile(feats) as ff:
         unreadable = sorted(set(names) - set(ff.entries))
     if unreadable:
@@ -230,21 +238,30 @@ def triangulate_scene(
             f"{len(unreadable)} image(s) of the model could not be read: {unreadable[:5]}. "
             "Fix or remove them (see the warnings above)."
         )
-    poses = {im.name: pose_matrix(im) for im in rec.images.values()}
-    pairs = pose_pairs(poses, num_neighbors=conf.num_neighbors, max_angle=conf.max_angle)
-    write_pairs(output / "pairs.txt", pairs)
-    match_config = match_config or match.MatchConfig()
-    if conf.guided and match_config.epipolar_threshold is None:
-        match_config = replace(match_config, epipolar_threshold=conf.max_error)
     by_name = {im.name: im for im in rec.images.values()}
-    matches = match.run(
-        feats,
-        pairs,
-        output / "matches.h5",
-        match_config,
-        overwrite=overwrite,
-        fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
-    )
+    if matches is None:
+        poses = {im.name: pose_matrix(im) for im in rec.images.values()}
+        pairs = pose_pairs(poses, num_neighbors=conf.num_neighbors, max_angle=conf.max_angle)
+        match_config = match_config or match.MatchConfig()
+        if conf.guided and match_config.epipolar_threshold is None:
+            match_config = replace(match_config, epipolar_threshold=conf.max_error)
+        matches = match.run(
+            feats,
+            pairs,
+            output / "matches.h5",
+            match_config,
+            overwrite=overwrite,
+            fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
+        )
+    else:
+        from ..io import match_entries
+
+        matches = Path(matches)
+        with MatchFile(matches) as mf:
+            pairs = sorted(p for p in match_entries(mf.h5) if p[0] in by_name and p[1] in by_name)
+        if not pairs:
+            raise ValueError(f"{matches} holds no pair of the reference model's images.")
+    write_pairs(output / "pairs.txt", pairs)
     pair_matches = read_pair_matches(by_name, feats, matches, pairs)  # validated before any write
     (output / "map.json").unlink(missing_ok=True)  # the map is inconsistent until rewritten
     db_path = output / "database.db"

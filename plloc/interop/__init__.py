@@ -1,0 +1,1 @@
+"""Interoperability with hloc and LIMAP file formats."""
