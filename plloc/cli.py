@@ -109,9 +109,21 @@ def _cmd_match(args: argparse.Namespace) -> int:
 
 
 def _cmd_pairs(args: argparse.Namespace) -> int:
-    from .pairs import exhaustive_pairs, pose_pairs, write_pairs
+    from .pairs import exhaustive_pairs, pose_pairs, retrieval_pairs, sequential_pairs, write_pairs
 
-    if args.model:
+    if args.features:
+        from .io import FeatureFile
+
+        if not (args.retrieval or args.sequential):
+            raise ValueError("With --features give --retrieval N and/or --sequential K.")
+        with FeatureFile(args.features) as ff:
+            pairs = set()
+            if args.retrieval:
+                pairs |= set(retrieval_pairs({n: ff.read(n).descriptors for n in ff.names}, args.retrieval))
+            if args.sequential:
+                pairs |= set(sequential_pairs(ff.names, args.sequential))
+        pairs = sorted(pairs)
+    elif args.model:
         from .mapping.colmap import pose_matrix, read_reference
 
         rec = read_reference(args.model)
@@ -486,6 +498,15 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--image-dir", help="exhaustive pairs of the images in this folder")
     g.add_argument("--model", help="COLMAP model folder with known poses (nearest cameras)")
+    g.add_argument(
+        "--features", help="features.h5: pairs by image retrieval and/or sequence (with the flags below)"
+    )
+    p.add_argument(
+        "--retrieval", type=int, default=None, help="with --features: the N most similar images (VLAD)"
+    )
+    p.add_argument(
+        "--sequential", type=int, default=None, help="with --features: the next K images in name order"
+    )
     p.add_argument("--num-neighbors", type=int, default=10, help="with --model: nearest cameras per image")
     p.add_argument(
         "--max-angle", type=float, default=60.0, help="with --model: max viewing-angle difference (deg)"

@@ -78,3 +78,35 @@ def pose_pairs(
         for j in cand[np.argsort(dist[i, cand])][:num_neighbors]:
             pairs.add(tuple(sorted((names[i], names[j]))))
     return sorted(pairs)
+
+
+def sequential_pairs(names: list[str], k: int) -> list[tuple[str, str]]:
+    """Each image (in sorted order, e.g. video frames) with the next ``k``."""
+    if k < 1:
+        raise ValueError(f"sequential needs k >= 1, got {k}.")
+    s = sorted(names)
+    return sorted({(s[i], s[j]) for i in range(len(s)) for j in range(i + 1, min(i + 1 + k, len(s)))})
+
+
+def retrieval_pairs(
+    descriptors: dict[str, np.ndarray], num: int, vocabulary: int = 64, seed: int = 0
+) -> list[tuple[str, str]]:
+    """Each image with its ``num`` most similar images by VLAD over plloc's own local
+    descriptors (``plloc.retrieval.VLAD``: a vocabulary learnt on these images).
+
+    Args:
+        descriptors: image name -> N x D local descriptors.
+    """
+    from .retrieval import VLAD
+
+    names = sorted(descriptors)
+    if num < 1:
+        raise ValueError(f"retrieval needs num >= 1, got {num}.")
+    if len(names) < 2:
+        return []
+    vlad = VLAD.fit([descriptors[n] for n in names], k=min(vocabulary, 8 * len(names)), seed=seed)
+    g = np.stack([vlad.encode(descriptors[n]) for n in names])
+    sim = g @ g.T
+    np.fill_diagonal(sim, -np.inf)
+    top = np.argsort(-sim, axis=1)[:, :num]
+    return sorted({tuple(sorted((names[i], names[j]))) for i in range(len(names)) for j in top[i]})

@@ -302,3 +302,28 @@ def test_boat_matching_bars():
     assert (perr <= 3).mean() >= 0.85
     lerr = line_match_errors(f0.lines, f1.lines, m.line_matches, H)
     assert len(lerr) >= 100 and (lerr[:100] <= 3).mean() >= 0.8
+
+
+def test_sequential_and_retrieval_pairs(feature_file, tmp_path):
+    from plloc.pairs import retrieval_pairs, sequential_pairs
+
+    assert sequential_pairs(["c", "a", "b", "d"], 2) == [
+        ("a", "b"),
+        ("a", "c"),
+        ("b", "c"),
+        ("b", "d"),
+        ("c", "d"),
+    ]
+    rng = np.random.default_rng(0)
+    # two "places": images of one place share most descriptors
+    places = [unit(rng.standard_normal((400, 32))) for _ in range(2)]
+    desc = {
+        f"p{p}_{k}.png": noisy(places[p][rng.permutation(400)[:300]], rng, 0.3)
+        for p in range(2)
+        for k in range(3)
+    }
+    pairs = retrieval_pairs(desc, 2)
+    assert pairs and all(a[:2] == b[:2] for a, b in pairs)  # never across places
+    out = tmp_path / "pairs.txt"
+    proc = plloc_cli("pairs", "--features", feature_file, "--retrieval", 1, "--sequential", 1, "-o", out)
+    assert "pairs written" in proc.stdout and len(read_pairs(out)) >= 2

@@ -19,16 +19,17 @@ import numpy as np
 import pycolmap
 
 from .. import extract, match
-from ..config import check_choice, config_from_dict, option
+from ..config import check_choice, check_range, config_from_dict, option
 from ..extractor import Extractor, load_model
 from ..io import FeatureFile
-from ..pairs import exhaustive_pairs, write_pairs
+from ..pairs import exhaustive_pairs, retrieval_pairs, write_pairs
 from .colmap import model_digest, quiet_colmap
 from .export import export_map
 from .lines3d import LiftConfig, track_errors
 from .triangulation import TriangulationResult, lift_scene_lines, read_pair_matches, write_map_identity
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+EXHAUSTIVE_UP_TO = 50  # larger collections are paired by retrieval by default
 
 
 @dataclass(frozen=True)
@@ -42,9 +43,18 @@ class ReconstructionConfig:
         None, "known intrinsics (COLMAP pixels), kept fixed", cli=False
     )
     lines: bool = option(True, "lift 3D lines (--no-lines: points only)")
+    pairs: str = option(
+        "auto",
+        "which image pairs are matched: exhaustive, retrieval (VLAD top --num-matched), "
+        f"or auto (exhaustive up to {EXHAUSTIVE_UP_TO} images)",
+        choices=("auto", "exhaustive", "retrieval"),
+    )
+    num_matched: int = option(20, "with retrieval: images matched with each image")
 
     def __post_init__(self):
         check_choice(self.mapper, ("incremental", "global"), "mapper")
+        check_choice(self.pairs, ("auto", "exhaustive", "retrieval"), "pairs")
+        check_range(self.num_matched, "num_matched", 1)
         check_choice(self.camera_mode, CAMERA_MODES, "camera_mode")
         if not hasattr(pycolmap.CameraModelId, self.camera_model) or self.camera_model == "INVALID":
             valid = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
@@ -114,7 +124,14 @@ def reconstruct(
     feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
     with FeatureFile(feats) as ff:
         names = [n for n in names if n in ff.entries]  # unreadable images were skipped with a warning
-    pairs = exhaustive_pairs(names)
+    if conf.pairs == "exhaustive" or (conf.pairs == "auto" and len(names) <= EXHAUSTIVE_UP_TO):
+        pairs = exhaustive_pairs(names)
+    else:
+        with FeatureFile(feats) as ff:
+            pairs = retrieval_pairs({n: ff.read(n).descriptors for n in names}, conf.num_matched)
+        logger.info(
+            "%d retrieval pairs (%d per image) for %d images", len(pairs), conf.num_matched, len(names)
+        )
     write_pairs(output / "pairs.txt", pairs)
     matches = match.run(feats, pairs, output / "matches.h5", overwrite=overwrite)
     (output / "map.json").unlink(missing_ok=True)
