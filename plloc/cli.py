@@ -286,6 +286,15 @@ def read_intrinsics(path) -> dict[str, dict]:
     return out
 
 
+def _read_retrieval(path) -> dict[str, list[str]]:
+    from .pairs import read_pairs
+
+    out: dict[str, list[str]] = {}
+    for a, b in read_pairs(path):
+        out.setdefault(a, []).append(b)
+    return out
+
+
 def _cmd_localize(args: argparse.Namespace) -> int:
     from .localization import LocalizationConfig, format_table
 
@@ -297,6 +306,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         scene_dir(args.root, args.scene)  # clear message with the download command when absent
         output = args.output or f"outputs/7scenes/{args.scene}"
         model = _load_model(args)
+        retrieval = _read_retrieval(args.retrieval) if args.retrieval else None
         table = localize_7scenes.run(
             args.root,
             args.scene,
@@ -306,6 +316,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             depth_dir=args.depth,
             config=conf,
             overwrite=args.overwrite,
+            reference=args.reference,
+            retrieval=retrieval,
         )
         print(format_table(table))
         print(f"Poses written to {output}")
@@ -315,7 +327,6 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     if not args.output:
         raise ValueError("Give -o poses.txt (the results file to write).")
     from .localization import LocalizationMap, localize, write_results
-    from .pairs import read_pairs
 
     cams = read_intrinsics(args.intrinsics)
     qdir = Path(args.queries)
@@ -323,9 +334,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"Query folder not found: {qdir}.")
     retrieval = None
     if args.retrieval:
-        retrieval = {}
-        for a, b in read_pairs(args.retrieval):
-            retrieval.setdefault(a, []).append(b)
+        retrieval = _read_retrieval(args.retrieval)
         unknown = sorted(set(retrieval) - set(cams))
         if unknown:
             raise ValueError(
@@ -579,10 +588,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --scene: depth maps registered to the colour images "
         "(seq-XX/frame-XXXXXX.depth.png, mm) to depth-correct the map points",
     )
+    p.add_argument(
+        "--reference",
+        default=None,
+        help="with --scene: hloc's 7scenes_sfm_triangulated/SCENE/triangulated (the published protocol: "
+        "SfM pseudo ground truth, list_test.txt); default: the dataset's KinectFusion poses",
+    )
     p.add_argument("--map", default=None, help="map folder written by `plloc triangulate`")
     p.add_argument("--queries", default=None, help="query image folder (with --map)")
     p.add_argument("--intrinsics", default=None, help="'name MODEL W H params...' per query (with --map)")
-    p.add_argument("--retrieval", default=None, help="pairs file 'query db_image' (default: plloc's VLAD)")
+    p.add_argument(
+        "--retrieval",
+        default=None,
+        help="pairs file 'query db_image' (e.g. hloc's SCENE_top10.txt; default: plloc's VLAD)",
+    )
     p.add_argument(
         "-o",
         "--output",

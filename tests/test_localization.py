@@ -143,3 +143,47 @@ def test_localize_errors(tmp_path):
         check=False,
     )
     assert proc.returncode == 2 and "expected 'name MODEL WIDTH HEIGHT" in proc.stderr
+
+
+def test_published_7scenes_protocol(tmp_path):
+    """hloc's layout of the published protocol: a COLMAP model of all frames (SfM pseudo
+    ground truth, here the true poses in a world shifted by 30 cm), list_test.txt and
+    DenseVLAD-style retrieval pairs. The map and the evaluation use the model's poses."""
+    import pycolmap
+
+    from plloc.datasets.sevenscenes import read_camera, read_split, reference_model
+    from plloc.synthetic import write_7scenes
+
+    root = tmp_path / "7scenes"
+    write_7scenes(root / "synth", n_train=14, n_test=4)
+    train, test = read_split(root, "synth", "Train"), read_split(root, "synth", "Test")
+    offset = np.array([0.3, 0.0, 0.0])  # x_world' = x_world + offset
+    shifted = {n: np.c_[P[:, :3], P[:, 3] - P[:, :3] @ offset] for n, P in {**train, **test}.items()}
+    ref = root / "7scenes_sfm_triangulated" / "synth" / "triangulated"
+    rec = reference_model(shifted, read_camera(root / "synth"), ref)
+    rec.write(str(ref))  # hloc distributes binary models
+    (ref / "list_test.txt").write_text("".join(f"{n}\n" for n in sorted(test)))
+    centres = {n: -P[:, :3].T @ P[:, 3] for n, P in train.items()}
+    pairs = root / "7scenes_densevlad_retrieval_top_10" / "synth_top10.txt"
+    pairs.parent.mkdir(parents=True)
+    rows = []
+    for q, P in sorted(test.items()):
+        c = -P[:, :3].T @ P[:, 3]
+        rows += [f"{q} {n}\n" for n in sorted(centres, key=lambda m: np.linalg.norm(centres[m] - c))[:4]]
+    pairs.write_text("".join(rows))
+    out = tmp_path / "out"
+    proc = plloc_cli(
+        "localize", "--scene", "synth", "--root", root, "--reference", ref, "--retrieval", pairs,
+        "-o", out, "--max-keypoints", 1024,
+    )  # fmt: skip
+    rows = {ln.split()[0]: ln.split()[1:] for ln in proc.stdout.splitlines() if ln.startswith("points")}
+    assert float(rows["points"][4]) >= 0.75 and float(rows["points"][2]) < 5  # cm, in the model's frame
+    m = pycolmap.Reconstruction(str(out / "map" / "model"))
+    assert m.num_images() == 14  # the training frames of the model
+    got = {
+        ln.split()[0]: np.array(ln.split()[1:], float)
+        for ln in (out / "poses_points.txt").read_text().splitlines()
+    }
+    for n in test:  # poses are in the shifted frame: the raw ones are 30 cm away
+        if n in got:
+            assert np.abs(got[n][4:] - shifted[n][:, 3]).max() < 0.05

@@ -15,9 +15,11 @@ from tqdm import tqdm
 from ..extractor import Extractor
 from ..image import read_image
 from ..localization import LocalizationConfig, LocalizationMap, evaluate, localize, write_results
+from ..mapping.colmap import pose_matrix, subset_model
 from ..mapping.depth import read_depth_png
 from ..mapping.triangulation import triangulate_scene
-from .sevenscenes import read_camera, read_split, reference_model, scene_dir
+from ..pose import camera_dict
+from .sevenscenes import published_split, read_camera, read_split, reference_model, scene_dir
 
 
 def build_map(
@@ -28,6 +30,7 @@ def build_map(
     every: int = 1,
     depth_dir: str | Path | None = None,
     overwrite: bool = False,
+    reference: str | Path | None = None,
 ) -> Path:
     """Reference model of the training frames and its point + line map.
 
@@ -37,10 +40,16 @@ def build_map(
     """
     d = scene_dir(root, scene)
     output = Path(output)
-    train = read_split(root, scene, "Train")
-    train = {n: p for k, (n, p) in enumerate(sorted(train.items())) if k % every == 0}
     ref = output / "reference"
-    reference_model(train, read_camera(d), ref)
+    if reference is not None:  # the published SfM pseudo ground truth (hloc's layout)
+        rec, train_names, _ = published_split(reference)
+        sub = subset_model(rec, train_names[::every], reference)
+        ref.mkdir(parents=True, exist_ok=True)
+        sub.write_text(str(ref))
+    else:
+        train = read_split(root, scene, "Train")
+        train = {n: p for k, (n, p) in enumerate(sorted(train.items())) if k % every == 0}
+        reference_model(train, read_camera(d), ref)
     depth = None
     if depth_dir is not None:
         depth_dir = Path(depth_dir)
@@ -65,17 +74,36 @@ def run(
     depth_dir: str | Path | None = None,
     config: LocalizationConfig | None = None,
     overwrite: bool = False,
+    reference: str | Path | None = None,
+    retrieval: dict[str, list[str]] | None = None,
 ) -> dict:
     """Map, localize, evaluate; writes ``poses_points.txt`` / ``poses_points_lines.txt``.
-    Each query is extracted once and localized points-only and with lines."""
+    Each query is extracted once and localized points-only and with lines.
+
+    reference: hloc's ``7scenes_sfm_triangulated/<scene>/triangulated`` (the published
+    protocol: map poses and ground truth from that SfM model, test frames from its
+    ``list_test.txt``); default: the dataset's KinectFusion poses and splits.
+    retrieval: query -> database images (e.g. hloc's DenseVLAD top-10 pairs); default:
+    plloc's VLAD.
+    """
     d = scene_dir(root, scene)
     output = Path(output)
     conf = config or LocalizationConfig()
-    map_dir = build_map(root, scene, output, model, every, depth_dir, overwrite)
+    map_dir = build_map(root, scene, output, model, every, depth_dir, overwrite, reference)
     lmap = LocalizationMap.load(map_dir)
-    test = read_split(root, scene, "Test")
-    test = {n: p for k, (n, p) in enumerate(sorted(test.items())) if k % query_every == 0}
-    cam = read_camera(d)
+    if reference is not None:
+        rec, _, test_names = published_split(reference)
+        by_name = {im.name: im for im in rec.images.values()}
+        test = {n: pose_matrix(by_name[n]) for n in test_names[::query_every]}
+        cams = {n: camera_dict(rec.cameras[by_name[n].camera_id]) for n in test}
+    else:
+        test = read_split(root, scene, "Test")
+        test = {n: p for k, (n, p) in enumerate(sorted(test.items())) if k % query_every == 0}
+        cams = dict.fromkeys(test, read_camera(d))
+    if retrieval is not None:
+        missing = sorted(set(test) - set(retrieval))
+        if missing:
+            raise ValueError(f"{len(missing)} test frame(s) have no retrieved images: {missing[:3]}.")
     queries = {n: d / n for n in test}
     feats = {}
     for n in tqdm(sorted(queries), desc="query features", unit="img"):
@@ -83,11 +111,18 @@ def run(
             feats[n] = model.extract(read_image(queries[n]))
         except (FileNotFoundError, ValueError):
             pass  # reported as a failed query by localize
-    cams = dict.fromkeys(test, cam)
     table = {}
     variants = [("points", False)] + ([("points+lines", True)] if lines else [])
     for label, use_lines in variants:
-        res = localize(model, lmap, queries, cams, config=replace(conf, use_lines=use_lines), features=feats)
+        res = localize(
+            model,
+            lmap,
+            queries,
+            cams,
+            retrieval=retrieval,
+            config=replace(conf, use_lines=use_lines),
+            features=feats,
+        )
         write_results(output / f"poses_{label.replace('+', '_')}.txt", res)
         table[label] = evaluate(res, test)
     return table

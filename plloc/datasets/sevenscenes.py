@@ -67,6 +67,33 @@ def read_split(root: str | Path, scene: str, split: str) -> dict[str, np.ndarray
     return out
 
 
+def published_split(reference: str | Path):
+    """The published 7-Scenes protocol of hloc and LIMAP (Brachmann et al., ICCV 2021's SfM
+    pseudo ground truth): ``reference`` is ``7scenes_sfm_triangulated/<scene>/triangulated``,
+    a COLMAP model of every frame, with ``list_test.txt`` naming the test frames.
+    Returns (model, training names, test names); the test frames' poses in the model are
+    the ground truth, the training frames (with their model poses) make the map."""
+    from ..mapping.colmap import read_reference
+
+    reference = Path(reference)
+    rec = read_reference(reference)
+    lst = reference / "list_test.txt"
+    if not lst.is_file():
+        raise FileNotFoundError(
+            f"{lst} not found: --reference must be hloc's "
+            "7scenes_sfm_triangulated/<scene>/triangulated folder."
+        )
+    test = [ln.strip() for ln in lst.read_text().splitlines() if ln.strip()]
+    names = {im.name for im in rec.images.values()}
+    missing = sorted(set(test) - names)
+    if missing:
+        raise ValueError(f"{len(missing)} test frame(s) of {lst} are not in the model: {missing[:3]}.")
+    train = sorted(names - set(test))
+    if not train:
+        raise ValueError(f"The model {reference} has no training frames (every image is in list_test.txt).")
+    return rec, train, sorted(test)
+
+
 def reference_model(poses: dict[str, np.ndarray], camera: dict, output: str | Path):
     """A COLMAP model (one camera, the given poses, no points) written to ``output``."""
     import pycolmap
