@@ -354,3 +354,17 @@ def test_distorted_cameras_are_undistorted_for_lines(tmp_path):
             proj = np.asarray(cam.img_from_cam(np.ascontiguousarray(xc)))
             errs += [np.min(np.linalg.norm(proj - e, axis=1)) for e in raw]  # endpoints to the curve
     assert np.median(errs) < 1.0 and np.percentile(errs, 90) < 3.0
+
+
+def test_download_scripts_know_the_published_files():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "dl7", Path(__file__).resolve().parents[1] / "datasets" / "download_7scenes.py"
+    )
+    dl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(dl)
+    assert set(dl.HLOC_GT) == {"7scenes_sfm_triangulated.zip", "7scenes_densevlad_retrieval_top_10.zip"}
+    url = dl.gdrive_url(dl.HLOC_GT["7scenes_sfm_triangulated.zip"])
+    assert url.startswith("https://drive.usercontent.google.com/download?id=1cu6KUR7") and "confirm=t" in url
