@@ -1,7 +1,8 @@
 """LIMAP 2.0 known-pose 3D line triangulation, as a reference for plloc's 3D lines.
 
 This is a standalone script for LIMAP's own virtual environment (package ``pylimap``
-2.0.0, imported as ``limap``, with ``pycolmap`` 4.2.0). It imports neither plloc nor torch,
+2.0.0, imported as ``limap``, with ``pycolmap`` 4.2.0). It needs neither torch nor an
+installed plloc (it imports ``plloc.interop.limap`` from this repository),
 so that a benchmark can run it in a subprocess next to plloc's mapping and compare the two
 sets of 3D lines on the same images and poses:
 
@@ -68,6 +69,10 @@ import limap.sfm
 import numpy as np
 import pycolmap
 from limap.image.line.register_detector import DetectorOptions, get_detector
+
+# plloc's LIMAP glue needs only numpy, h5py and pycolmap: importable here without torch
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from plloc.interop.limap import build_structure_db, collect_tracks  # noqa: E402
 
 # ----------------------------------------------------------------------------- inputs
 
@@ -200,27 +205,6 @@ def exhaustive_neighbors(
 # ----------------------------------------------------------------------- triangulation
 
 
-def build_structure_db(
-    db_path: Path,
-    recon: pycolmap.Reconstruction,
-    lines: dict[int, np.ndarray],
-    matches: dict[tuple[int, int], np.ndarray] | None,
-) -> None:
-    """Create LIMAP's structure database: one Structure2d per image, lines, matches."""
-    limap.scene.create_structure_db(db_path)
-    line_objs = {
-        image_id: limap.geometry.get_line2d_vector_from_array(segs.reshape(-1, 4))
-        for image_id, segs in lines.items()
-    }
-    with limap.scene.StructureDatabase.open(db_path) as db:
-        # Structure2d's point count must equal the image's number of 2D points in the
-        # model (checked by LIMAP), hence the initialization from the reconstruction.
-        limap.scene.initialize_structures_from_reconstruction(db, recon)
-        limap.scene.import_line_detections(db, line_objs)
-        for (a, b), m in (matches or {}).items():
-            db.write_line_matches(a, b, np.ascontiguousarray(m, dtype=np.uint32))
-
-
 def triangulate(
     recon: pycolmap.Reconstruction,
     db_path: Path,
@@ -237,23 +221,6 @@ def triangulate(
     holistic = limap.sfm.pipelines.global_line_triangulation(recon, db_path, options, neighbors)
     # In LIMAP 2.0 ``lines3D`` is a read-only property: {line3D_id: Line3d}.
     return holistic.structure_recon.lines3D
-
-
-def collect_tracks(lines3d, index_of_id: dict[int, int]):
-    """Flatten LIMAP's 3D lines into segments, track offsets and (image, line) supports."""
-    segments, offsets, supports = [], [0], []
-    # Sort by LIMAP's line id for a deterministic order.
-    for line_id in sorted(lines3d):
-        line = lines3d[line_id]
-        segments.append(np.asarray(line.as_array(), dtype=np.float64).reshape(2, 3))
-        for el in line.track.elements:
-            supports.append((index_of_id[el.image_id], el.point2D_idx))
-        offsets.append(len(supports))
-    return (
-        np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3),
-        np.asarray(offsets, dtype=np.int64),
-        np.asarray(supports, dtype=np.int32).reshape(-1, 2),
-    )
 
 
 # ---------------------------------------------------------------------------- main

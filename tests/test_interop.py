@@ -126,3 +126,21 @@ def test_triangulate_from_hloc_files(tmp_path, random_checkpoint):
         "--features", f2, "--matches", m2, "--no-lines",
     )  # fmt: skip
     assert f"{direct.reconstruction.num_points3D()}" in proc.stdout.split("points3D:")[1].split()[0]
+
+
+def test_limap_lines_into_a_plloc_map(tmp_path, random_checkpoint):
+    """plloc's 2D lines and matches through LIMAP's triangulation, back as the map's lines."""
+    pytest.importorskip("limap")  # optional extra plloc[limap]; pylimap pins pycolmap 4.2.0
+    from plloc.interop.limap import export_structure_db, triangulate_map_lines
+    from plloc.localization import LocalizationMap
+    from plloc.mapping.export import read_tracks
+    from plloc.mapping.triangulation import triangulate_scene
+
+    images_dir, ref = tiny_eth3d(tmp_path / "eth3d")
+    model = plloc.load_model(random_checkpoint, max_keypoints=256)
+    triangulate_scene(images_dir, ref, tmp_path / "map", model=model)
+    assert export_structure_db(tmp_path / "map", tmp_path / "s.db").is_file()
+    out = triangulate_map_lines(tmp_path / "map", use_in_map=True)
+    tracks, names, identity = read_tracks(out)
+    assert identity["source"] == "limap" and len(names) == 4
+    LocalizationMap.load(tmp_path / "map")  # map.json records LIMAP's lines: still consistent

@@ -1,0 +1,130 @@
+"""How plloc's unknown-pose pipeline grows with the number of images.
+
+    python pipelines/benchmark_scale.py [--sizes 25 50 100 200] [--out /tmp/plloc_scale] [--fountain]
+
+For each size, a synthetic collection of that many 640 x 480 views of plloc's generated
+room (``plloc.synthetic``; one camera path, so neighbouring views overlap) goes through the
+stages of ``plloc reconstruct`` in a fresh process: extraction, retrieval pairs (VLAD,
+``--num-matched`` per image; the default above 50 images), matching, and COLMAP's
+incremental SfM + 3D lines. Printed per size: seconds per stage, seconds per image of
+extraction + matching (which must stay flat: fixed pairs per image), and the process's peak
+memory after each stage. ``--fountain`` adds fountain-P11 (11 images, 1536 x 1024).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def write_collection(root: Path, n: int) -> Path:
+    import cv2
+
+    from plloc.synthetic import DEFAULT_K, camera_path, make_scene, render
+
+    img_dir = root / "images"
+    if img_dir.is_dir() and len(list(img_dir.glob("*.png"))) == n:
+        return img_dir
+    img_dir.mkdir(parents=True, exist_ok=True)
+    scene = make_scene(0)
+    for k, (R, t) in enumerate(camera_path(n, 0, radius=1.2)):
+        img, _ = render(scene, DEFAULT_K, R, t, 640, 480)
+        cv2.imwrite(str(img_dir / f"view_{k:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return img_dir
+
+
+def run_one(images: Path, out: Path, num_matched: int) -> dict:
+    """The stages of ``plloc reconstruct`` with their times and peak memory."""
+    import plloc
+    from plloc import extract, match
+    from plloc.io import FeatureFile
+    from plloc.mapping.reconstruction import reconstruct
+    from plloc.pairs import exhaustive_pairs, retrieval_pairs, write_pairs
+
+    row = {}
+    model = plloc.load_model(max_keypoints=2048)
+    names = extract.list_image_files(images)
+    t = time.perf_counter()
+    feats = extract.run(model, images, out / "features.h5", names=names)
+    row["extract_s"], row["rss_extract_mb"] = time.perf_counter() - t, rss_mb()
+    t = time.perf_counter()
+    with FeatureFile(feats) as ff:
+        desc = {n: ff.read(n).descriptors for n in names}
+    pairs = exhaustive_pairs(names) if len(names) <= 50 else retrieval_pairs(desc, num_matched)
+    write_pairs(out / "pairs.txt", pairs)
+    row["pairs_s"], row["pairs"] = time.perf_counter() - t, len(pairs)
+    t = time.perf_counter()
+    match.run(feats, pairs, out / "matches.h5")
+    row["match_s"], row["rss_match_mb"] = time.perf_counter() - t, rss_mb()
+    t = time.perf_counter()
+    res = reconstruct(images, out, model=model, camera_model="PINHOLE", camera_params=[525, 525, 320, 240],
+                      camera_mode="single", num_matched=num_matched)  # fmt: skip
+    row["sfm_lines_s"], row["rss_sfm_mb"] = time.perf_counter() - t, rss_mb()
+    row["registered"] = res.reconstruction.num_reg_images()
+    row["line_tracks"] = len(res.line_tracks)
+    row["images"] = len(names)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[25, 50, 100, 200])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_scale"))
+    ap.add_argument("--num-matched", type=int, default=20)
+    ap.add_argument("--fountain", action="store_true")
+    ap.add_argument("--child", nargs=2, default=None, help=argparse.SUPPRESS)  # images out
+    args = ap.parse_args()
+    if args.child:  # one size, in its own process (clean peak-memory figures)
+        print(json.dumps(run_one(Path(args.child[0]), Path(args.child[1]), args.num_matched)))
+        return
+    jobs = []
+    for n in args.sizes:
+        jobs.append(
+            (f"synthetic {n}", write_collection(args.out / f"synthetic_{n}", n), args.out / f"run_{n}")
+        )
+    if args.fountain:
+        jobs.append(
+            ("fountain-P11", SHARED / "multiview" / "fountain-P11" / "images", args.out / "run_fountain")
+        )
+    print(f"{'collection':<16}{'images':>7}{'pairs':>7}{'extract s':>10}{'match s':>9}{'(e+m)/img s':>12}"
+          f"{'SfM+lines s':>12}{'registered':>11}{'peak MB':>9}")  # fmt: skip
+    for label, images, out in jobs:
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        cmd = [
+            sys.executable,
+            __file__,
+            "--child",
+            str(images),
+            str(out),
+            "--num-matched",
+            str(args.num_matched),
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{label}: failed\n{proc.stderr[-2000:]}")
+            continue
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        per = (r["extract_s"] + r["match_s"]) / r["images"]
+        print(
+            f"{label:<16}{r['images']:>7}{r['pairs']:>7}{r['extract_s']:>10.1f}{r['match_s']:>9.1f}{per:>12.3f}"
+            f"{r['sfm_lines_s']:>12.1f}{r['registered']:>11}{r['rss_sfm_mb']:>9.0f}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
