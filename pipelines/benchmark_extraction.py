@@ -1,34 +1,35 @@
-"""Extraction benchmark: network, fast LSD, classical LSD and OpenCV LSD, one run.
+"""Extraction benchmark: plloc against OpenCV SIFT + LSD (and the official UPAL release), one run.
 
-    python pipelines/benchmark_extraction.py [--image PATH] [--repeats 7] [--weights W]
+    python pipelines/benchmark_extraction.py [--repeats 7] [--weights W] [--upal-python PATH]
+        [--load] [--sizes 800x800 1536x1024 640x427]
 
-Times on the boat image resized to 800 px long side (default image:
-../shared/data/homography/boat/img1.png, falling back to plloc's generated sample):
-network forward (fp32, bf16), lines in DF mode (preprocessing + growing) on a distance
-field rasterised from OpenCV's segments and on the trained model's own DF (embedded
-weights, or --weights), lines in classical mode, OpenCV's LSD, and the full extraction
-(network + DKD + SDDH + DF-mode lines + endpoint descriptors) at 800x800 with the trained
-model. Prints a table of medians, the ratios
-against OpenCV measured in the same run, and the process's peak memory.
+On fountain-P11 image 0 resized to each size (INTER_AREA): plloc's full extraction
+(embedded model, 2048 keypoints: network, DKD, DF-mode lines, SDDH descriptors) with its
+per-stage milliseconds (``Extractor.extract(timings=...)``), OpenCV SIFT (2048 features) +
+OpenCV LSD on the same image, and their ratio; lines alone (plloc's DF mode on the learned
+DF, classical mode, OpenCV LSD) at 800 px; the network in fp32 and bf16; the peak memory of
+an extraction at the largest size (a fresh process). ``--upal-python`` times the official
+UPAL release (``upal`` + ``points-lsd``, random weights, fp32) in its own venv through
+``pipelines/upal_runner.py``. ``--load`` repeats the plloc / OpenCV rows while one other
+CPU-bound process runs (a busy loop) and prints each one's slowdown. Medians of
+``--repeats`` after a warm-up. Run it on an idle machine.
 """
 
 from __future__ import annotations
 
 import argparse
-import resource
+import json
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import cv2
-import torch
+import numpy as np
 
-from plloc.extractor import Extractor, cpu_supports_bf16, load_model
-from plloc.lines import detect_lines, distance_field_from_segments
-from plloc.models.upal import UPAL
-from plloc.sample import sample_image
-
-DEFAULT_IMAGE = Path(__file__).resolve().parents[2] / "shared/data/homography/boat/img1.png"
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+IMAGE = SHARED / "multiview" / "fountain-P11" / "images" / "0000.jpg"
 
 
 def timeit(fn, repeats: int) -> float:
@@ -41,103 +42,156 @@ def timeit(fn, repeats: int) -> float:
     return statistics.median(times) * 1e3
 
 
-class SyntheticDFNet(UPAL):
-    """UPAL whose DF output is replaced by a given field after the real forward pass."""
+def load_image(size: tuple[int, int]) -> np.ndarray:
+    if IMAGE.is_file():
+        img = cv2.cvtColor(cv2.imread(str(IMAGE)), cv2.COLOR_BGR2RGB)
+    else:
+        from plloc.sample import sample_image
 
-    df: torch.Tensor
+        img = sample_image(1536, 1024)
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
 
-    def forward_dense(self, image):
-        out = super().forward_dense(image)
-        out.distance_field = self.df.to(out.heatmap)[None, None]
-        return out
+
+def opencv_fn(img: np.ndarray):
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    sift, lsd = cv2.SIFT_create(2048), cv2.createLineSegmentDetector()
+    return lambda: (sift.detectAndCompute(grey, None), lsd.detect(grey))
+
+
+def plloc_rows(model, sizes, repeats: int) -> dict:
+    rows = {}
+    for w, h in sizes:
+        img = load_image((w, h))
+        t_pl = timeit(lambda img=img: model.extract(img), repeats)
+        stages: dict[str, list[float]] = {}
+        for _ in range(repeats):
+            d: dict = {}
+            model.extract(img, timings=d)
+            for k, v in d.items():
+                stages.setdefault(k, []).append(v)
+        t_cv = timeit(opencv_fn(img), repeats)
+        f = model.extract(img)
+        rows[f"{w}x{h}"] = {
+            "plloc_ms": t_pl,
+            "opencv_ms": t_cv,
+            "stages": {k: statistics.median(v) for k, v in stages.items()},
+            "keypoints": len(f.keypoints),
+            "lines": len(f.lines),
+        }
+    return rows
+
+
+def peak_memory(size: str, weights) -> float:
+    """Max RSS (MB) of a fresh process that extracts one image of ``size``."""
+    here = str(Path(__file__).parent)
+    code = (
+        f"import resource, sys, cv2; sys.path.insert(0, {here!r}); import benchmark_extraction as b, plloc;"
+        f"m = plloc.load_model({weights!r}); w, h = map(int, {size!r}.split('x'));"
+        "m.extract(b.load_image((w, h)));"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def upal_rows(python: str, sizes, repeats: int) -> dict:
+    runner = Path(__file__).with_name("upal_runner.py")
+    out = subprocess.run(
+        [
+            python,
+            str(runner),
+            "--image",
+            str(IMAGE),
+            "--repeats",
+            str(repeats),
+            "--sizes",
+            *[f"{w}x{h}" for w, h in sizes],
+        ],
+        capture_output=True,
+        text=True,
+    )
+    if out.returncode != 0:
+        print(f"official UPAL timing failed:\n{out.stderr[-1500:]}")
+        return {}
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--image", type=Path, default=DEFAULT_IMAGE)
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--weights", default=None, help="model for the learned-DF rows (default: embedded)")
-    args = parser.parse_args()
-    torch.manual_seed(0)
-    if args.image.is_file():
-        rgb = cv2.cvtColor(cv2.imread(str(args.image)), cv2.COLOR_BGR2RGB)
-        source = args.image.name
-    else:
-        rgb, source = sample_image(850, 680), "generated sample"
-    h, w = rgb.shape[:2]
-    s = 800 / max(h, w)
-    rgb = cv2.resize(rgb, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
-    grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-    h, w = grey.shape
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--weights", default=None, help="default: the embedded model")
+    ap.add_argument("--sizes", nargs="+", default=["800x800", "1536x1024", "640x427"])
+    ap.add_argument("--upal-python", default=None, help="python of a venv with upal + points-lsd")
+    ap.add_argument("--load", action="store_true", help="also under one competing CPU-bound process")
+    args = ap.parse_args()
+    import torch
+
+    from plloc.extractor import cpu_supports_bf16, load_model
+    from plloc.lines import detect_lines
+    from plloc.models.upal import UPAL
+
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
+    model = load_model(args.weights, max_keypoints=2048)
+    rows = plloc_rows(model, sizes, args.repeats)
+    upal = upal_rows(args.upal_python, sizes, max(3, args.repeats // 2)) if args.upal_python else {}
+
+    print(f"\nplloc extraction benchmark: fountain-P11 image 0, {torch.get_num_threads()} threads, "
+          f"bf16={model.use_bf16}, medians of {args.repeats}\n")  # fmt: skip
+    head = f"| {'image':<10} | {'plloc ms':>9} | {'SIFT-2048 + LSD ms':>18} | {'ratio':>6} |"
+    if upal:
+        head += f" {'official UPAL ms':>16} | {'UPAL / plloc':>12} |"
+    print(head)
+    for key, r in rows.items():
+        ratio = r["plloc_ms"] / r["opencv_ms"]
+        line = f"| {key:<10} | {r['plloc_ms']:9.0f} | {r['opencv_ms']:18.0f} | {ratio:6.2f} |"
+        if upal and key in upal:
+            line += f" {upal[key]:16.0f} | {upal[key] / r['plloc_ms']:12.2f} |"
+        print(line)
+    print("\nper stage (ms): " + ", ".join(rows))
+    stage_names = list(next(iter(rows.values()))["stages"])
+    for s in stage_names:
+        print(f"  {s:<12}" + "".join(f"{r['stages'][s]:>10.1f}" for r in rows.values()))
+    print("  keypoints / lines: " + ", ".join(f"{r['keypoints']} / {r['lines']}" for r in rows.values()))
+
+    # lines alone at 800 px, and the network alone
+    img = load_image((800, 532))
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
     lsd = cv2.createLineSegmentDetector()
-    cv_segments = lsd.detect(grey)[0].reshape(-1, 2, 2)
-    df = distance_field_from_segments(grey.shape, cv_segments)
-    grey_t, df_t = torch.from_numpy(grey).float() / 255.0, torch.from_numpy(df)
-
-    rows = []
     t_cv = timeit(lambda: lsd.detect(grey), args.repeats)
-    rows.append(("OpenCV LSD", t_cv, f"{len(cv_segments)} segments"))
     t_cl = timeit(lambda: detect_lines(grey), args.repeats)
-    rows.append(("plloc classical LSD", t_cl, f"{len(detect_lines(grey)[0])} segments"))
-    t_df = timeit(lambda: detect_lines(grey_t, df_t), args.repeats)
-    rows.append(("plloc fast LSD, rasterised DF", t_df, f"{len(detect_lines(grey_t, df_t)[0])} segments"))
-    trained = None
-    try:
-        trained = load_model(args.weights, device="cpu")
-    except FileNotFoundError:
-        print("No trained weights: learned-DF rows skipped (pass --weights).")
-    if trained is not None and trained.has_distance_field:
-        learned = torch.from_numpy(trained.extract(rgb, max_lines=0).distance_field)
-        t_df = timeit(lambda: detect_lines(grey_t, learned), args.repeats)
-        rows.append(("plloc fast LSD, learned DF", t_df, f"{len(detect_lines(grey_t, learned)[0])} segments"))
-
+    learned = torch.from_numpy(model.extract(img, max_lines=0).distance_field)
+    grey_t = torch.from_numpy(grey).float() / 255.0
+    t_df = timeit(lambda: detect_lines(grey_t, learned), args.repeats)
+    print(f"\nlines at 800x532: OpenCV LSD {t_cv:.1f} ms; plloc DF mode {t_df:.1f} ms ({t_df / t_cv:.2f}x); "
+          f"plloc classical {t_cl:.1f} ms ({t_cl / t_cv:.2f}x)")  # fmt: skip
     net = UPAL().eval()
-    x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255
+    x = torch.rand(1, 3, 800, 800)
     with torch.inference_mode():
         t32 = timeit(lambda: net.forward_dense(x), max(3, args.repeats // 2))
-        rows.append((f"network forward fp32 {w}x{h}", t32, "random init (same cost)"))
+        msg = f"network forward 800x800 (random init, unfused): fp32 {t32:.0f} ms"
         if cpu_supports_bf16():
-            netc = UPAL().eval().to(memory_format=torch.channels_last)
+            fused = net.fused().to(memory_format=torch.channels_last)
             xc = x.contiguous(memory_format=torch.channels_last)
             with torch.autocast("cpu", dtype=torch.bfloat16):
-                t16 = timeit(lambda: netc.forward_dense(xc), args.repeats)
-            rows.append((f"network forward bf16 {w}x{h}", t16, "autocast + channels_last"))
+                t16 = timeit(lambda: fused.forward_dense(xc), args.repeats)
+            msg += f"; bf16 + channels_last + BN folding {t16:.0f} ms ({t32 / t16:.1f}x faster)"
+    print(msg)
+    big = max(args.sizes, key=lambda s: np.prod([int(v) for v in s.split("x")]))
+    print(f"peak memory of one extraction at {big} (fresh process): {peak_memory(big, args.weights):.0f} MB")
 
-    sq = cv2.resize(rgb, (800, 800), interpolation=cv2.INTER_AREA)
-    sq_grey = cv2.cvtColor(sq, cv2.COLOR_RGB2GRAY)
-    full_net = SyntheticDFNet().eval()
-    full_net.df = torch.from_numpy(
-        distance_field_from_segments(sq_grey.shape, lsd.detect(sq_grey)[0].reshape(-1, 2, 2))
-    )
-    model = (
-        trained if trained is not None and trained.has_distance_field else Extractor(full_net, device="cpu")
-    )
-    t_full = timeit(lambda: model.extract(sq), args.repeats)
-    f = model.extract(sq)
-    rows.append(
-        (
-            f"full extraction 800x800 ({'trained' if model is trained else 'rasterised DF'})",
-            t_full,
-            f"{len(f.keypoints)} kpts, {len(f.lines)} lines, bf16={model.use_bf16}",
-        )
-    )
-
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(
-        f"\nplloc extraction benchmark: {source} at {w}x{h}, "
-        f"{torch.get_num_threads()} threads, median of {args.repeats}\n"
-    )
-    print(f"| {'step':<34} | {'ms':>8} | {'x OpenCV LSD':>12} | notes")
-    print(f"|{'-' * 36}|{'-' * 10}|{'-' * 14}|------")
-    for name, ms, note in rows:
-        print(f"| {name:<34} | {ms:8.1f} | {ms / t_cv:12.2f} | {note}")
-    print(f"\npeak memory (process max RSS): {peak_mb:.0f} MB")
-    print(
-        f"bars: DF-mode lines <= 0.5x OpenCV: {t_df / t_cv:.2f}x; classical <= 1.5x: {t_cl / t_cv:.2f}x; "
-        f"full extraction <= 1000 ms: {t_full:.0f} ms"
-    )
+    if args.load:
+        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            time.sleep(1.0)
+            loaded = plloc_rows(model, sizes[:1], args.repeats)
+        finally:
+            hog.kill()
+        key = next(iter(loaded))
+        sp = loaded[key]["plloc_ms"] / rows[key]["plloc_ms"]
+        so = loaded[key]["opencv_ms"] / rows[key]["opencv_ms"]
+        print(f"\nunder one competing CPU-bound process at {key}: plloc {loaded[key]['plloc_ms']:.0f} ms "
+              f"({sp:.2f}x slower), OpenCV {loaded[key]['opencv_ms']:.0f} ms ({so:.2f}x); "
+              f"bar <= OpenCV's + 0.5: {'met' if sp <= so + 0.5 else 'not met'}")  # fmt: skip
 
 
 if __name__ == "__main__":

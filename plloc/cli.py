@@ -49,11 +49,23 @@ def _match_config(args: argparse.Namespace, exclude: tuple[str, ...] = ()):
     return from_arguments(MatchConfig, args, lines=from_arguments(LineMatchConfig, args), **drop)
 
 
+def _pool(args: argparse.Namespace):
+    """A Ray pool for --workers / --cluster, else a no-op context."""
+    import contextlib
+
+    if args.workers is None and args.cluster is None:
+        return contextlib.nullcontext(None)
+    from .distributed import RayPool
+
+    return RayPool(workers=args.workers, cluster=args.cluster, threads=args.threads)
+
+
 def _cmd_extract(args: argparse.Namespace) -> int:
     from . import extract
 
     model = _load_model(args)
-    out = extract.run(model, args.image_dir, args.output, overwrite=args.overwrite)
+    with _pool(args) as pool:
+        out = extract.run(model, args.image_dir, args.output, overwrite=args.overwrite, pool=pool)
     print(f"Features written to {out}")
     return 0
 
@@ -103,7 +115,13 @@ def _cmd_match(args: argparse.Namespace) -> int:
             pairs = exhaustive_pairs(ff.names)
     else:
         pairs = read_pairs(args.pairs)
-    out = match.run(args.features, pairs, args.output, _match_config(args), overwrite=args.overwrite)
+    from .runtime import set_threads
+
+    set_threads(args.threads)
+    with _pool(args) as pool:
+        out = match.run(
+            args.features, pairs, args.output, _match_config(args), overwrite=args.overwrite, pool=pool
+        )
     print(f"{len(pairs)} pairs matched into {out}")
     return 0
 
@@ -464,6 +482,14 @@ def _model_flags(p: argparse.ArgumentParser) -> None:
     add_arguments(p, ExtractorConfig, title="extraction")
 
 
+def _cluster_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group('distributed (Ray, pip install "plloc[cluster]")')
+    g.add_argument(
+        "--workers", type=int, default=None, help="start a local Ray instance with N worker processes"
+    )
+    g.add_argument("--cluster", default=None, help="join an existing Ray cluster at HOST:PORT")
+
+
 def _match_flags(p: argparse.ArgumentParser, exclude: tuple[str, ...] = ()) -> None:
     from .match import MatchConfig
     from .matching import LineMatchConfig
@@ -493,6 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("image_dir", help="folder of images (searched recursively)")
     p.add_argument("-o", "--output", required=True, help="features.h5 to write (resumed when it exists)")
     p.add_argument("--overwrite", action="store_true", help="recompute instead of resuming")
+    _cluster_flags(p)
     _model_flags(p)
     p.set_defaults(func=_cmd_extract)
 
@@ -528,6 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exhaustive", action="store_true", help="match every pair of images in features.h5")
     p.add_argument("-o", "--output", required=True, help="matches.h5 to write (resumed when it exists)")
     p.add_argument("--overwrite", action="store_true", help="recompute instead of resuming")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    _cluster_flags(p)
     _match_flags(p)
     p.set_defaults(func=_cmd_match)
 

@@ -48,6 +48,7 @@ def run(
     output: str | Path,
     names: list[str] | None = None,
     overwrite: bool = False,
+    pool=None,
 ) -> Path:
     """Extract features of every image under ``image_dir`` into ``output``.
 
@@ -57,6 +58,8 @@ def run(
         output: the features.h5 path (layout in ``plloc.io``).
         names: relative image paths to extract (default: all images found).
         overwrite: recompute everything instead of resuming.
+        pool: a ``plloc.distributed.RayPool`` to fan the images out over its workers
+            (the model must come from ``plloc.load_model``).
 
     Returns:
         ``output``. Images that cannot be read are skipped with a warning (and retried
@@ -68,9 +71,15 @@ def run(
     if missing:
         raise FileNotFoundError(f"{len(missing)} image(s) not found in {image_dir}: {missing[:5]}")
     failed = []
-    with stage_file(
-        output, features_identity(extractor), "features", overwrite, weights_file=extractor.weights_file
-    ) as h5:
+    identity = features_identity(extractor)
+    if pool is not None and extractor.spec is None:
+        raise ValueError(
+            "Distributed extraction needs a model from plloc.load_model (its workers load it too)."
+        )
+    with stage_file(output, identity, "features", overwrite, weights_file=extractor.weights_file) as h5:
+        from .distributed import merge_shards
+
+        merge_shards(h5, output, identity)  # what the workers of a killed run finished
         stored = feature_entries(h5)
         sha = {n: file_sha256(image_dir / n) for n in names}
         changed = [n for n in names if n in stored and stored[n]["image_sha256"] != sha[n]]
@@ -84,6 +93,15 @@ def run(
         logger.info(
             "Extracting %d images (%d already done) into %s", len(todo), len(names) - len(todo), output
         )
+        if pool is not None and todo:
+            for name in todo:  # stale groups are replaced by the workers' ones
+                if name in h5:
+                    del h5[name]
+            pool.extract(extractor.spec, image_dir, todo, output)
+            merge_shards(h5, output, identity)
+            done = feature_entries(h5)
+            failed = [n for n in todo if n not in done]  # unreadable: the workers skipped them
+            todo = []
         for name in tqdm(todo, desc="extract", unit="img", disable=not todo):
             try:
                 image = read_image(image_dir / name)

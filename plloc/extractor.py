@@ -116,12 +116,14 @@ class Extractor:
         line_options: dict | None = None,
         weights_sha256: str | None = None,
         weights_file: str = "",
+        spec: dict | None = None,
     ):
         self.device = resolve_device(device)
         self.kind = kind
         # what the features are a function of: the weights' content, not their file name
         self.weights_sha256 = weights_sha256 or state_dict_digest(net)
         self.weights_file = weights_file
+        self.spec = spec  # how to load it again (distributed workers): load_model's arguments
         self.config = config or ExtractorConfig()
         self.line_config = LineConfig.from_dict(line_options or {})
         self.net = net.to(self.device).eval().fused()  # BN folded into the convolutions
@@ -268,6 +270,11 @@ def load_model(
     config = ExtractorConfig.from_dict(options)
     net, kind, _, sha = load_network(weights, with_sha256=True)
     name = "embedded" if weights is None else Path(weights).name
+    spec = {
+        "weights": None if weights is None else str(Path(weights).resolve()),
+        "device": str(device),
+        "options": {**config.to_dict(), "line_options": line_options},
+    }
     return Extractor(
         net,
         config,
@@ -276,4 +283,5 @@ def load_model(
         line_options=line_options,
         weights_sha256=sha,
         weights_file=name,
+        spec=spec,
     )

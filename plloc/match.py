@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from .config import check_range, config_from_dict, option
 from .geometry import sampson_mask
-from .io import FeatureFile, array_digest, match_entries, stage_file, write_matches
+from .io import FeatureFile, array_digest, match_entries, pair_key, stage_file, write_matches
 from .matching import (
     LineMatchConfig,
     guided_line_mask,
@@ -132,12 +132,14 @@ def run(
     config: MatchConfig | None = None,
     overwrite: bool = False,
     fundamentals: Callable[[str, str], np.ndarray] | None = None,
+    pool=None,
 ) -> Path:
     """Match every pair of images of ``features`` into ``output`` (layout in ``plloc.io``).
 
     fundamentals: ``(name0, name1) -> F`` from known poses, needed when
     ``config.epipolar_threshold`` is set (pose-guided matching); F is part of each pair's
     identity then.
+    pool: a ``plloc.distributed.RayPool`` to fan the pairs out over its workers.
     """
     conf = config or MatchConfig()
     uses_f = conf.epipolar_threshold is not None or (conf.guided and fundamentals is not None)
@@ -149,6 +151,9 @@ def run(
         check_pairs(pairs, ff.names, features)
         identity = {"stage": "matches", "matching": conf.to_dict(), "features": ff.identity_digest}
         with stage_file(output, identity, "matches", overwrite) as out:
+            from .distributed import merge_shards
+
+            merge_shards(out, output, identity)  # what the workers of a killed run finished
             stored = match_entries(out)
 
             def want(a: str, b: str) -> tuple[dict, np.ndarray | None]:
@@ -171,6 +176,17 @@ def run(
             logger.info(
                 "Matching %d pairs (%d already done) into %s", len(todo), len(pairs) - len(todo), output
             )
+            if pool is not None and todo:
+                if uses_f:
+                    raise ValueError(
+                        "Pose-guided matching (known poses) runs in one process: drop --workers."
+                    )
+                for (a, b), _, _ in todo:
+                    if pair_key(a, b) in out:
+                        del out[pair_key(a, b)]
+                pool.match(Path(features), [key for key, _, _ in todo], output, conf.to_dict())
+                merge_shards(out, output, identity)
+                todo = []
             for (a, b), ident, F in tqdm(todo, desc="match", unit="pair", disable=not todo):
                 write_matches(out, a, b, match_pair(ff.read(a), ff.read(b), conf, F), ident)
                 out.flush()
