@@ -29,7 +29,7 @@ import pycolmap
 import plloc
 from plloc.datasets.sevenscenes import reference_model
 from plloc.localization import LocalizationMap, evaluate, localize, pose_errors
-from plloc.mapping.colmap import pose_matrix
+from plloc.mapping.colmap import camera_and_poses
 from plloc.mapping.triangulation import triangulate_scene
 from plloc.pairs import pose_pairs
 
@@ -81,9 +81,7 @@ def result_errors(results, poses, names) -> list[tuple[float, float]]:
 
 def fountain(model, out: Path, loo: bool, query_resize: int | None = None, weights=None) -> None:
     rec = pycolmap.Reconstruction(str(FOUNTAIN / "sparse_gt"))
-    cam = rec.cameras[next(iter(rec.images.values())).camera_id]
-    camera = {"model": cam.model.name, "width": cam.width, "height": cam.height, "params": list(cam.params)}
-    poses = {im.name: pose_matrix(im) for im in rec.images.values()}
+    camera, poses = camera_and_poses(rec)
     names = sorted(poses)
     even, odd = names[::2], names[1::2]
     lmap = plloc_map(model, FOUNTAIN / "images", poses, camera, even, out / "fountain")

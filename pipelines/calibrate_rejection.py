@@ -27,7 +27,7 @@ import pycolmap
 import plloc
 from plloc.datasets.sevenscenes import read_camera, read_split, reference_model
 from plloc.localization import LocalizationConfig, LocalizationMap, localize_one, pose_errors
-from plloc.mapping.colmap import pose_matrix
+from plloc.mapping.colmap import camera_and_poses
 from plloc.mapping.triangulation import triangulate_scene
 from plloc.synthetic import write_7scenes
 
@@ -91,9 +91,7 @@ def main() -> None:
     wrong = [(p.name, img, guessed_camera(img)) for p in bsds for img in [rgb(p)]]
 
     rec = pycolmap.Reconstruction(str(CASTLE / "sparse_gt"))
-    cam = rec.cameras[next(iter(rec.images.values())).camera_id]
-    camera = {"model": cam.model.name, "width": cam.width, "height": cam.height, "params": list(cam.params)}
-    poses = {im.name: pose_matrix(im) for im in rec.images.values()}
+    camera, poses = camera_and_poses(rec)
     names = sorted(poses)
     even, odd = names[::2], names[1::2]
     reference_model({n: poses[n] for n in even}, camera, args.out / "castle_ref")

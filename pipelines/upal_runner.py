@@ -42,14 +42,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 from upal import UPAL
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmark_extraction import timeit  # noqa: E402 (plain timing helper: no plloc import)
 
 
 def log(msg: str) -> None:
@@ -74,16 +76,6 @@ def extract(model: UPAL, rgb: np.ndarray) -> dict[str, torch.Tensor]:
     return model.extract(image)
 
 
-def time_ms(fn, repeats: int) -> float:
-    fn()  # warm-up (allocator, oneDNN kernel selection)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) * 1e3
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--image", required=True, help="input image (any size; resized per --sizes)")
@@ -106,7 +98,7 @@ def main() -> None:
     for text in args.sizes:
         w, h = parse_size(text)
         rgb = np.ascontiguousarray(load_rgb(args.image, (w, h)))
-        ms = time_ms(lambda rgb=rgb: extract(model, rgb), args.repeats)
+        ms = timeit(lambda rgb=rgb: extract(model, rgb), args.repeats)
         out = extract(model, rgb)  # one more call, only for the log below
         log(
             f"{w}x{h}: {ms:.1f} ms (median of {args.repeats}), "

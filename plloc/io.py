@@ -302,23 +302,45 @@ def read_features(path: str | Path, name: str) -> Features:
         return read_features_from(h5, name)
 
 
-class FeatureFile:
-    """A features.h5 opened for reading: ``names``, ``entries`` (digests), ``identity``,
-    ``read(name)`` (validated, with a small cache). Use as a context manager."""
+class _StageReader:
+    """A stage file opened for reading, its schema checked; a context manager."""
 
-    def __init__(self, path: str | Path, cache_size: int = 64):
+    what, producer = "stage", "the stage that wrote it"
+
+    def __init__(self, path: str | Path):
         self.path = Path(path)
         if not self.path.is_file():
-            raise FileNotFoundError(f"Features file not found: {self.path}. Run `plloc extract` first.")
+            raise FileNotFoundError(
+                f"{self.what.capitalize()} file not found: {self.path}. Run {self.producer} first."
+            )
         self.h5 = open_h5(self.path)
         if self.h5.attrs.get("schema_version") != SCHEMA_VERSION:
             v = self.h5.attrs.get("schema_version")
             self.h5.close()
             raise StageMismatch(
-                f"{self.path} is a features file of schema {v}, this plloc reads schema {SCHEMA_VERSION}: "
-                "re-extract it (`plloc extract ... --overwrite`)."
+                f"{self.path} is a {self.what} file of schema {v}, this plloc reads schema {SCHEMA_VERSION}: "
+                f"rerun {self.producer} with --overwrite."
             )
         self.identity = read_identity(self.h5) or {}
+
+    def close(self) -> None:
+        self.h5.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class FeatureFile(_StageReader):
+    """A features.h5 opened for reading: ``names``, ``entries`` (digests), ``identity``,
+    ``read(name)`` (validated, with a small cache). Use as a context manager."""
+
+    what, producer = "features", "`plloc extract`"
+
+    def __init__(self, path: str | Path, cache_size: int = 64):
+        super().__init__(path)
         self.entries = feature_entries(self.h5)
         self.names = list(self.entries)
         self._cache: dict[str, Features] = {}
@@ -339,15 +361,6 @@ class FeatureFile:
                 self._cache.clear()
             self._cache[name] = read_features_from(self.h5, name)
         return self._cache[name]
-
-    def close(self) -> None:
-        self.h5.close()
-
-    def __enter__(self) -> FeatureFile:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # ---- matches.h5 --------------------------------------------------------------------------
@@ -438,24 +451,12 @@ def _read_pair(h5: h5py.File, name0: str, name1: str) -> tuple[Matches, dict] | 
     return None
 
 
-class MatchFile:
+class MatchFile(_StageReader):
     """A matches.h5 opened for reading. ``get(name0, name1, counts0, counts1)`` returns
     validated ``Matches`` (also for a pair stored as (name1, name0), swapped); ``counts``
     are (keypoints, lines) of each image. Use as a context manager."""
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        if not self.path.is_file():
-            raise FileNotFoundError(f"Matches file not found: {self.path}. Run `plloc match` first.")
-        self.h5 = open_h5(self.path)
-        if self.h5.attrs.get("schema_version") != SCHEMA_VERSION:
-            v = self.h5.attrs.get("schema_version")
-            self.h5.close()
-            raise StageMismatch(
-                f"{self.path} is a matches file of schema {v}, this plloc reads schema {SCHEMA_VERSION}: "
-                "rerun `plloc match ... --overwrite`."
-            )
-        self.identity = read_identity(self.h5) or {}
+    what, producer = "matches", "`plloc match`"
 
     def get(
         self,
@@ -479,15 +480,6 @@ class MatchFile:
         if counts0 is not None and counts1 is not None:
             validate_matches(m, counts0, counts1, f"{self.path} ({name0}, {name1})")
         return m
-
-    def close(self) -> None:
-        self.h5.close()
-
-    def __enter__(self) -> MatchFile:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def read_matches(path: str | Path, name0: str, name1: str) -> Matches:

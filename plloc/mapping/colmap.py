@@ -148,6 +148,14 @@ def check_image_names(rec: pycolmap.Reconstruction, image_dir: str | Path) -> li
     return names
 
 
+def camera_and_poses(rec: pycolmap.Reconstruction) -> tuple[dict, dict[str, np.ndarray]]:
+    """(COLMAP-style dict of the first image's camera, name -> 3 x 4 cam_from_world) of a model."""
+    from ..pose import camera_dict
+
+    first = next(iter(rec.images.values()))
+    return camera_dict(rec.cameras[first.camera_id]), {im.name: pose_matrix(im) for im in rec.images.values()}
+
+
 def pose_matrix(image: pycolmap.Image) -> np.ndarray:
     """3 x 4 cam_from_world of a registered image."""
     return np.asarray(image.cam_from_world().matrix())

@@ -15,27 +15,51 @@ import numpy as np
 from numba import config, get_thread_id, njit, prange
 
 
+@njit(cache=True, inline="always")
+def _corners(x, y, h, w):
+    """Rows of the (H*W) x C table and bilinear weights of the 4 corners of (x, y) (row -1
+    for corners outside the map): r00, r01, r10, r11, w00, w01, w10, w11."""
+    x0, y0 = math.floor(x), math.floor(y)
+    x1, y1 = x0 + 1, y0 + 1
+    fx, fy = x - x0, y - y0
+    in_x0, in_x1 = 0 <= x0 <= w - 1, 0 <= x1 <= w - 1
+    in_y0, in_y1 = 0 <= y0 <= h - 1, 0 <= y1 <= h - 1
+    r00 = int(y0) * w + int(x0) if in_y0 and in_x0 else -1
+    r01 = int(y0) * w + int(x1) if in_y0 and in_x1 else -1
+    r10 = int(y1) * w + int(x0) if in_y1 and in_x0 else -1
+    r11 = int(y1) * w + int(x1) if in_y1 and in_x1 else -1
+    w00, w01 = np.float32((1 - fy) * (1 - fx)), np.float32((1 - fy) * fx)
+    w10, w11 = np.float32(fy * (1 - fx)), np.float32(fy * fx)
+    return r00, r01, r10, r11, w00, w01, w10, w11
+
+
+@njit(cache=True, inline="always")
+def _acc(out, p, table, row, wgt):
+    if row >= 0:
+        for k in range(out.shape[1]):
+            out[p, k] += wgt * table[row, k]
+
+
+@njit(cache=True, inline="always")
+def _acc_bf16(out, p, table, row, wgt, bits, vals):
+    if row >= 0:
+        for k in range(out.shape[1]):
+            bits[k] = np.uint32(table[row, k]) << 16  # bf16 -> fp32: the high half
+        for k in range(out.shape[1]):
+            out[p, k] += wgt * vals[k]
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _bilinear_f32(table, h, w, pts, out):
     n, c = out.shape
     for p in prange(n):
-        x, y = pts[p, 0], pts[p, 1]
-        x0, y0 = math.floor(x), math.floor(y)
+        r00, r01, r10, r11, w00, w01, w10, w11 = _corners(pts[p, 0], pts[p, 1], h, w)
         for k in range(c):
             out[p, k] = 0.0
-        for dy in range(2):
-            yi = y0 + dy
-            if yi < 0 or yi > h - 1:
-                continue
-            wy = 1.0 - abs(y - yi)
-            for dx in range(2):
-                xi = x0 + dx
-                if xi < 0 or xi > w - 1:
-                    continue
-                wgt = np.float32(wy * (1.0 - abs(x - xi)))
-                row = int(yi) * w + int(xi)
-                for k in range(c):
-                    out[p, k] += wgt * table[row, k]
+        _acc(out, p, table, r00, w00)
+        _acc(out, p, table, r01, w01)
+        _acc(out, p, table, r10, w10)
+        _acc(out, p, table, r11, w11)
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -45,25 +69,13 @@ def _bilinear_bf16(table, h, w, pts, out, bits_all, vals_all):
         tid = get_thread_id()
         bits = bits_all[tid]  # per-thread scratch: uint32 bits and their float32 view
         vals = vals_all[tid]
-        x, y = pts[p, 0], pts[p, 1]
-        x0, y0 = math.floor(x), math.floor(y)
+        r00, r01, r10, r11, w00, w01, w10, w11 = _corners(pts[p, 0], pts[p, 1], h, w)
         for k in range(c):
             out[p, k] = 0.0
-        for dy in range(2):
-            yi = y0 + dy
-            if yi < 0 or yi > h - 1:
-                continue
-            wy = 1.0 - abs(y - yi)
-            for dx in range(2):
-                xi = x0 + dx
-                if xi < 0 or xi > w - 1:
-                    continue
-                wgt = np.float32(wy * (1.0 - abs(x - xi)))
-                row = int(yi) * w + int(xi)
-                for k in range(c):
-                    bits[k] = np.uint32(table[row, k]) << 16  # bf16 -> fp32: the high half
-                for k in range(c):
-                    out[p, k] += wgt * vals[k]
+        _acc_bf16(out, p, table, r00, w00, bits, vals)
+        _acc_bf16(out, p, table, r01, w01, bits, vals)
+        _acc_bf16(out, p, table, r10, w10, bits, vals)
+        _acc_bf16(out, p, table, r11, w11, bits, vals)
 
 
 @njit(cache=True, parallel=True, nogil=True)
