@@ -44,6 +44,11 @@ class LocalizationConfig:
         30, "fewer point + line inliers than this is a failure (set on wrong-scene queries, README)"
     )
     min_inlier_ratio: float = option(0.05, "fewer inliers than this share of the 2D-3D matches is a failure")
+    mapped_only: bool = option(
+        True,
+        "match queries only to the database keypoints and lines that have a 3D point or line "
+        "(--no-mapped-only: to all of them, then keep those)",
+    )
 
     def __post_init__(self):
         check_range(self.num_retrieved, "num_retrieved", 1)
@@ -137,6 +142,23 @@ class LocalizationMap:
         vlad, gd = _load_vlad(map_dir, names, feats, fid, digests, vocabulary)
         return cls(names, feats, point_ids, xyz, segs, vlad, gd, len(xyz), ntracks)
 
+    def mapped(self, name: str) -> tuple[Features, np.ndarray, np.ndarray]:
+        """The database image's features that have a 3D point (keypoints) or a 3D line
+        (lines), and the indices they have in the image's full features."""
+        cache = self.__dict__.setdefault("_mapped", {})
+        if name not in cache:
+            f = self.features[name]
+            kp = np.flatnonzero(self.point_ids[name] >= 0)
+            ln = np.array(sorted(li for (n, li) in self.line_segments if n == name), np.int64)
+            sub = Features(
+                f.keypoints[kp], f.keypoint_scores[kp], f.descriptors[kp],
+                f.lines[ln].reshape(-1, 2, 2), f.line_scores[ln],
+                f.line_descriptors[ln].reshape(len(ln), 2, -1),
+                f.image_size,
+            )  # fmt: skip
+            cache[name] = (sub, kp, ln)
+        return cache[name]
+
     def retrieve(self, feats: Features, k: int) -> list[str]:
         return self.vlad.top_k(self.vlad.encode(feats.descriptors), self.global_desc, self.names, k)
 
@@ -162,16 +184,28 @@ def _load_vlad(map_dir: Path, names, feats, features_identity: str, digests: dic
 
 
 def correspondences(
-    query: Features, lmap: LocalizationMap, db_names: list[str], config: MatchConfig | None = None
+    query: Features,
+    lmap: LocalizationMap,
+    db_names: list[str],
+    config: MatchConfig | None = None,
+    mapped_only: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """2D-3D points (N x 2, N x 3) and lines (K x 2 x 2, K x 2 x 3) of a query. A query
     keypoint matched to the same 3D point through several database images is counted
     once (likewise a query line and a 3D line), so inlier counts are counts of distinct
-    correspondences."""
+    correspondences. ``mapped_only``: the query is matched to the database features that
+    have 3D counterparts only (fewer candidates: faster, and no match is spent on features
+    the pose cannot use)."""
     pairs_p: set[tuple[int, int]] = set()
     pairs_l: dict[tuple[int, int], np.ndarray] = {}
     for name in db_names:
-        m = match_pair(query, lmap.features[name], config)
+        if mapped_only:
+            sub, kp_idx, ln_idx = lmap.mapped(name)
+            m = match_pair(query, sub, config)
+            m.point_matches = np.c_[m.point_matches[:, 0], kp_idx[m.point_matches[:, 1]]].astype(np.int32)
+            m.line_matches = np.c_[m.line_matches[:, 0], ln_idx[m.line_matches[:, 1]]].astype(np.int32)
+        else:
+            m = match_pair(query, lmap.features[name], config)
         pm = m.point_matches
         ids = lmap.point_ids[name][pm[:, 1]] if len(pm) else np.zeros(0, np.int64)
         for qi, pid in zip(pm[ids >= 0, 0], ids[ids >= 0], strict=True):
@@ -206,7 +240,7 @@ def localize_one(
     db = [n for n in db if n in lmap.features]
     if not db:
         return PoseResult("failed", "no retrieved image is in the map")
-    p2, p3, l2, l3 = correspondences(feats, lmap, db)
+    p2, p3, l2, l3 = correspondences(feats, lmap, db, mapped_only=conf.mapped_only)
     opts = {
         "max_point_error": conf.max_point_error,
         "max_line_error": conf.max_line_error,
