@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -83,6 +84,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_scale"))
     ap.add_argument("--num-matched", type=int, default=20)
     ap.add_argument("--fountain", action="store_true")
+    ap.add_argument("--workers", type=int, default=0, help="also time extract + match with N Ray workers")
     ap.add_argument("--child", nargs=2, default=None, help=argparse.SUPPRESS)  # images out
     args = ap.parse_args()
     if args.child:  # one size, in its own process (clean peak-memory figures)
@@ -100,8 +102,6 @@ def main() -> None:
     print(f"{'collection':<16}{'images':>7}{'pairs':>7}{'extract s':>10}{'match s':>9}{'(e+m)/img s':>12}"
           f"{'SfM+lines s':>12}{'registered':>11}{'peak MB':>9}")  # fmt: skip
     for label, images, out in jobs:
-        import shutil
-
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
         cmd = [
@@ -124,6 +124,33 @@ def main() -> None:
             f"{r['sfm_lines_s']:>12.1f}{r['registered']:>11}{r['rss_sfm_mb']:>9.0f}",
             flush=True,
         )
+    if args.workers:
+        workers_check(args.out, args.workers)
+
+
+def workers_check(out: Path, workers: int) -> None:
+    """``plloc extract`` + ``plloc match`` (retrieval pairs) on 50 views: one process vs
+    ``--workers N`` (a local Ray instance; its start-up included)."""
+    images = write_collection(out / "synthetic_50", 50)
+    pairs = out / "w_pairs.txt"
+    times = {}
+    for label, extra in (("one process", []), (f"{workers} Ray workers", ["--workers", str(workers)])):
+        d = out / f"w_{len(extra)}"
+        shutil.rmtree(d, ignore_errors=True)
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "plloc", "extract", str(images), "-o", str(d / "f.h5"), *extra],
+                       check=True, capture_output=True)  # fmt: skip
+        if not pairs.is_file():
+            subprocess.run([sys.executable, "-m", "plloc", "pairs", "--features", str(d / "f.h5"), "--retrieval",
+                            "20", "-o", str(pairs)], check=True, capture_output=True)  # fmt: skip
+        subprocess.run([sys.executable, "-m", "plloc", "match", str(d / "f.h5"), "--pairs", str(pairs), "-o",
+                        str(d / "m.h5"), *extra], check=True, capture_output=True)  # fmt: skip
+        times[label] = time.perf_counter() - t
+    base = times["one process"]
+    print(
+        "\nextract + match of 50 views: "
+        + ", ".join(f"{k} {v:.1f} s ({v / base:.2f}x)" for k, v in times.items())
+    )
 
 
 if __name__ == "__main__":
