@@ -141,8 +141,8 @@ def workers_check(out: Path, workers: int) -> None:
         subprocess.run([sys.executable, "-m", "plloc", "extract", str(images), "-o", str(d / "f.h5"), *extra],
                        check=True, capture_output=True)  # fmt: skip
         if not pairs.is_file():
-            subprocess.run([sys.executable, "-m", "plloc", "pairs", "--features", str(d / "f.h5"), "--retrieval",
-                            "20", "-o", str(pairs)], check=True, capture_output=True)  # fmt: skip
+            cmd = [sys.executable, "-m", "plloc", "pairs", "--features", str(d / "f.h5"), "--retrieval", "20"]
+            subprocess.run([*cmd, "-o", str(pairs)], check=True, capture_output=True)
         subprocess.run([sys.executable, "-m", "plloc", "match", str(d / "f.h5"), "--pairs", str(pairs), "-o",
                         str(d / "m.h5"), *extra], check=True, capture_output=True)  # fmt: skip
         times[label] = time.perf_counter() - t
