@@ -12,7 +12,8 @@ an extraction at the largest size (a fresh process). ``--upal-python`` times the
 UPAL release (``upal`` + ``points-lsd``, random weights, fp32) in its own venv through
 ``pipelines/upal_runner.py``. ``--load`` repeats the plloc / OpenCV rows while one other
 CPU-bound process runs (a busy loop) and prints each one's slowdown. Medians of
-``--repeats`` after a warm-up. Run it on an idle machine.
+``--repeats`` after a warm-up. The process is set up as the ``plloc`` command sets it up
+(``plloc.runtime``: OpenMP's passive wait policy, huge-page malloc). Run it on an idle machine.
 """
 
 from __future__ import annotations
@@ -117,6 +118,11 @@ def upal_rows(python: str, sizes, repeats: int) -> dict:
 
 
 def main() -> None:
+    # the process as the CLI sets it up: plloc first (OpenMP threads sleep when they wait;
+    # this must happen before torch loads), then huge-page malloc (a re-exec, as the CLI does)
+    import plloc.runtime
+
+    plloc.runtime.reexec_with_hugepages()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--weights", default=None, help="default: the embedded model")

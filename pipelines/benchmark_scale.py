@@ -5,7 +5,7 @@
 For each size, a synthetic collection of that many 640 x 480 views of plloc's generated
 room (``plloc.synthetic``; one camera path, so neighbouring views overlap) goes through the
 stages of ``plloc reconstruct`` in a fresh process: extraction, retrieval pairs (VLAD,
-``--num-matched`` per image; the default above 50 images), matching, and COLMAP's
+``--num-matched`` per image; the default once exhaustive pairing costs more per image), matching, and COLMAP's
 incremental SfM + 3D lines. Printed per size: seconds per stage, seconds per image of
 extraction + matching (which must stay flat: fixed pairs per image), and the process's peak
 memory after each stage. ``--fountain`` adds fountain-P11 (11 images, 1536 x 1024).
@@ -62,7 +62,8 @@ def run_one(images: Path, out: Path, num_matched: int) -> dict:
     t = time.perf_counter()
     with FeatureFile(feats) as ff:
         desc = {n: ff.read(n).descriptors for n in names}
-    pairs = exhaustive_pairs(names) if len(names) <= 50 else retrieval_pairs(desc, num_matched)
+    exhaustive = len(names) - 1 <= 2 * num_matched  # reconstruct's "auto" rule
+    pairs = exhaustive_pairs(names) if exhaustive else retrieval_pairs(desc, num_matched)
     write_pairs(out / "pairs.txt", pairs)
     row["pairs_s"], row["pairs"] = time.perf_counter() - t, len(pairs)
     t = time.perf_counter()

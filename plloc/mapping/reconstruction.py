@@ -29,7 +29,6 @@ from .lines3d import LiftConfig, track_errors
 from .triangulation import TriangulationResult, lift_scene_lines, read_pair_matches, write_map_identity
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
-EXHAUSTIVE_UP_TO = 50  # larger collections are paired by retrieval by default
 
 
 @dataclass(frozen=True)
@@ -45,8 +44,8 @@ class ReconstructionConfig:
     lines: bool = option(True, "lift 3D lines (--no-lines: points only)")
     pairs: str = option(
         "auto",
-        "which image pairs are matched: exhaustive, retrieval (VLAD top --num-matched), "
-        f"or auto (exhaustive up to {EXHAUSTIVE_UP_TO} images)",
+        "which image pairs are matched: exhaustive, retrieval (VLAD top --num-matched), or auto "
+        "(exhaustive while it means at most --num-matched pairs per image: up to 2 x num_matched + 1 images)",
         choices=("auto", "exhaustive", "retrieval"),
     )
     num_matched: int = option(20, "with retrieval: images matched with each image")
@@ -124,7 +123,7 @@ def reconstruct(
     feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
     with FeatureFile(feats) as ff:
         names = [n for n in names if n in ff.entries]  # unreadable images were skipped with a warning
-    if conf.pairs == "exhaustive" or (conf.pairs == "auto" and len(names) <= EXHAUSTIVE_UP_TO):
+    if conf.pairs == "exhaustive" or (conf.pairs == "auto" and len(names) - 1 <= 2 * conf.num_matched):
         pairs = exhaustive_pairs(names)
     else:
         with FeatureFile(feats) as ff:
