@@ -247,10 +247,16 @@ def test_fast_cpu_paths_match_the_reference():
         xc = x.contiguous(memory_format=torch.channels_last)
         n_cl, f_cl = net.to(memory_format=torch.channels_last), fused.to(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            slow_bf, fast_bf = n_cl.forward_dense(xc), f_cl.forward_dense(xc)
-    e_slow = (slow_bf.distance_field - ref.distance_field).abs().flatten().quantile(0.99)
-    e_fast = (fast_bf.distance_field - ref.distance_field).abs().flatten().quantile(0.99)
-    assert e_fast <= 1.5 * e_slow + 0.05
+            U.FUSED_NORMALIZE = False  # the eager bf16 path: no folding, torch's ops
+            try:
+                slow_bf = n_cl.forward_dense(xc)
+            finally:
+                U.FUSED_NORMALIZE = True
+            fast_bf = f_cl.forward_dense(xc)  # folded BN, fused conv+ReLU, fused Fn normalisation
+    for k in ("distance_field", "heatmap", "features"):
+        e_slow = (getattr(slow_bf, k).float() - getattr(ref, k)).abs().flatten().quantile(0.99)
+        e_fast = (getattr(fast_bf, k).float() - getattr(ref, k)).abs().flatten().quantile(0.99)
+        assert e_fast <= 1.5 * e_slow + 0.02, k
     # SDDH in bf16 GEMMs: descriptors within 1e-3 cosine of fp32 GEMMs on the same map
     fmap = fast_bf.features[0]
     kp = torch.rand(200, 2) * torch.tensor([127.0, 95.0])

@@ -105,3 +105,57 @@ def bilinear_rows(table: np.ndarray, h: int, w: int, pts: np.ndarray, bf16: bool
     else:
         _bilinear_f32(table, h, w, pts, out)
     return out
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _upsample_cat_normalize(full, low1, low2, low3, out, norm, fbits, fvals):
+    """Per output pixel: the full-resolution part's channels (bf16 bits), the three
+    lower-resolution parts (float32) upsampled bilinearly (align_corners=True),
+    L2-normalised over all channels in fp32; written as bf16 bits; the norm kept (fp32)."""
+    h, w, c0 = full.shape
+    ctot = out.shape[2]
+    for i in prange(h):
+        tid = get_thread_id()
+        bits = fbits[tid]
+        vals = fvals[tid]  # float32 view of bits
+        acc = np.empty(ctot, np.float32)
+        for j in range(w):
+            for k in range(c0):
+                bits[k] = np.uint32(full[i, j, k]) << 16
+            for k in range(c0):
+                acc[k] = vals[k]
+            base = c0
+            for low in (low1, low2, low3):
+                hl, wl, cl = low.shape
+                sy = i * (hl - 1) / (h - 1) if h > 1 else 0.0
+                sx = j * (wl - 1) / (w - 1) if w > 1 else 0.0
+                y0, x0 = int(sy), int(sx)
+                y1, x1 = min(y0 + 1, hl - 1), min(x0 + 1, wl - 1)
+                ly, lx = np.float32(sy - y0), np.float32(sx - x0)
+                w00, w01 = (1 - ly) * (1 - lx), (1 - ly) * lx
+                w10, w11 = ly * (1 - lx), ly * lx
+                a, b, c, d = low[y0, x0], low[y0, x1], low[y1, x0], low[y1, x1]
+                for k in range(cl):
+                    acc[base + k] = w00 * a[k] + w01 * b[k] + w10 * c[k] + w11 * d[k]
+                base += cl
+            s = np.float32(0.0)
+            for k in range(ctot):
+                s += acc[k] * acc[k]
+            n = np.float32(max(math.sqrt(s), 1e-12))
+            norm[i, j] = n
+            inv = np.float32(1.0) / n
+            for k in range(ctot):
+                vals[k] = acc[k] * inv
+            for k in range(ctot):  # fp32 bits -> bf16 (round to nearest even)
+                bb = bits[k]
+                out[i, j, k] = np.uint16(
+                    (bb + np.uint32(0x7FFF) + ((bb >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16)
+                )
+
+
+def upsample_cat_normalize(full, lows, out, norm) -> None:
+    """See ``_upsample_cat_normalize``: ``full`` H x W x C0 uint16 (bf16 bits), ``lows``
+    three h_k x w_k x C_k float32, ``out`` H x W x C uint16, ``norm`` H x W float32."""
+    c = max(out.shape[2], 1)
+    bits = np.empty((config.NUMBA_NUM_THREADS, c), np.uint32)
+    _upsample_cat_normalize(full, lows[0], lows[1], lows[2], out, norm, bits, bits.view(np.float32))

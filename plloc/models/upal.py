@@ -20,7 +20,9 @@ from .deform import DeformConv3x3
 
 DF_RADIUS = 5.0
 # SDDH's GEMMs in bf16 when the feature map is bf16 (CPU inference)
-SDDH_BF16_GEMM = True  # r: the distance field is predicted in (0, r] pixels
+SDDH_BF16_GEMM = True
+# CPU bf16 inference: upsampling, concatenation and normalisation of Fn in one numba pass
+FUSED_NORMALIZE = True  # r: the distance field is predicted in (0, r] pixels
 
 
 def _c3(cin: int, cout: int, bias: bool = False) -> nn.Conv2d:
@@ -131,6 +133,38 @@ class Encoder(nn.Module):
         self.conv3 = nn.Conv2d(64, q, 1, bias=False)
         self.conv4 = nn.Conv2d(128, q, 1, bias=False)
 
+    def parts(self, image: torch.Tensor) -> list[torch.Tensor]:
+        """The four 32-channel maps (full, 1/2, 1/8, 1/32 resolution) before upsampling."""
+        x1 = self.block1(image)
+        x2 = self.block2(F.avg_pool2d(x1, 2))
+        x3 = self.block3(F.avg_pool2d(x2, 4))
+        x4 = self.block4(F.avg_pool2d(x3, 4))
+        return [
+            _selu(c(x)) for c, x in ((self.conv1, x1), (self.conv2, x2), (self.conv3, x3), (self.conv4, x4))
+        ]
+
+    def normalized(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """CPU bf16 inference: (Fn, ||F||) at once, the upsampling, concatenation and
+        normalisation fused in one pass (``_sample_core.upsample_cat_normalize``) instead of
+        five full-resolution buffers. Fn: B x 128 x H x W bf16 channels_last; norm: B x 1 x H x W."""
+        from ._sample_core import upsample_cat_normalize
+
+        parts = self.parts(image)
+        b, _, h, w = parts[0].shape
+        ctot = sum(p.shape[1] for p in parts)
+        out = torch.empty((b, ctot, h, w), dtype=torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        norm = torch.empty((b, 1, h, w), dtype=torch.float32)
+
+        def bits(t):  # B x C x H x W bf16 -> H x W x C uint16 view (image k)
+            return t.permute(0, 2, 3, 1).contiguous().view(torch.int16).numpy().view(np.uint16)
+
+        full = bits(parts[0].to(torch.bfloat16))
+        lows = [p.float().permute(0, 2, 3, 1).contiguous().numpy() for p in parts[1:]]  # small maps
+        ob = out.permute(0, 2, 3, 1).view(torch.int16).numpy().view(np.uint16)
+        for k in range(b):
+            upsample_cat_normalize(full[k], [v[k] for v in lows], ob[k], norm[k, 0].numpy())
+        return out, norm
+
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x1 = self.block1(image)
         x2 = self.block2(F.avg_pool2d(x1, 2))
@@ -165,7 +199,10 @@ class KeypointBranch(nn.Module):
             _c3(4, 1),
         )
 
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+    def forward(self, feats: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+        """Scores of a feature map; ``scale``: B x 1 x H x W per-pixel factors of ``feats``
+        (given Fn and ||F||, the 128 -> 8 projection of F is ||F|| times that of Fn: it has
+        no bias)."""
         # The 128 -> 8 projection runs in the compute dtype (bf16 under autocast); the
         # small 3x3 layers and the sigmoid run in fp32. In bf16 the scores of strong
         # corners round to exactly 1.0: plateaus that NMS keeps whole and soft-argmax
@@ -173,7 +210,7 @@ class KeypointBranch(nn.Module):
         # duplicate within 2 px before this).
         x = self.score_head[0](feats)
         with torch.autocast(device_type=x.device.type, enabled=False):
-            x = x.float()
+            x = x.float() if scale is None else x.float() * scale
             for layer in self.score_head[1:]:
                 x = layer(x)
             return torch.sigmoid(x)
@@ -423,9 +460,26 @@ class UPAL(nn.Module):
         top, left = ph // 2, pw // 2
         if ph or pw:
             image = F.pad(image, (left, pw - left, top, ph - top), mode="replicate")
+        crop = (slice(None), slice(None), slice(top, top + h), slice(left, left + w))
+        fused = (
+            FUSED_NORMALIZE
+            and not torch.is_grad_enabled()
+            and image.device.type == "cpu"
+            and torch.is_autocast_enabled("cpu")
+            and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        )
+        if fused:  # CPU bf16 inference: Fn and its norm in one pass; heat from Fn x norm
+            fn_full, norm = self.encoder_backbone.normalized(image)
+            heat = self.keypoint_and_junction_branch(fn_full, scale=norm)
+            fn = fn_full[crop]
+            heat = heat[crop].float()
+            df = None
+            if self.distance_field_branch is not None:
+                y = self.distance_field_branch(fn).float()
+                df = DF_RADIUS * torch.exp(-y)
+            return DenseOutput(heatmap=heat, features=fn, distance_field=df)
         feats = self.encoder_backbone(image)
         heat = self.keypoint_and_junction_branch(feats)
-        crop = (slice(None), slice(None), slice(top, top + h), slice(left, left + w))
         # Fn stays in the compute dtype and memory layout: converting the 128-channel
         # full-resolution map costs more than the whole encoder on a CPU.
         if torch.is_grad_enabled():
