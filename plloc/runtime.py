@@ -80,10 +80,15 @@ def reexec_with_hugepages() -> None:
         logger.debug("No re-exec with huge pages: %s", e)
 
 
-def numba_cache_is_warm(module_stem: str) -> bool:
-    """Whether numba's cache holds compiled code of a plloc module (e.g. ``_lsd_core``)."""
-    root = Path(os.environ.get("NUMBA_CACHE_DIR") or cache_dir() / "numba")
-    return root.is_dir() and any(root.rglob(f"{module_stem}*.nbi"))
+def numba_cache_is_warm(dispatcher) -> bool:
+    """Whether numba's cache holds compiled code of this numba function (its cache folder is
+    specific to the installed source file, so another install's cache does not count)."""
+    try:
+        folder = Path(dispatcher._cache._cache_path)
+        name = dispatcher.py_func.__qualname__
+    except AttributeError:
+        return True  # no cache information: say nothing
+    return folder.is_dir() and any(folder.glob(f"*{name}-*.nbi"))
 
 
 def set_threads(n: int | None) -> None:

@@ -220,6 +220,13 @@ def test_numba_cache_and_packaging_stay_outside_the_package(tmp_path):
     cache = Path(out.stdout.strip())
     assert cache == tmp_path / ".cache" / "plloc" / "numba"
     assert Path(plloc.__file__).parent not in cache.parents
+    # a cold cache is noticed (the first extraction says it compiles), a warm one is not
+    code = (
+        "import plloc; from plloc.runtime import numba_cache_is_warm; "
+        "from plloc.lines._lsd_core import grow_segments; print(numba_cache_is_warm(grow_segments))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.strip() == "False"
     # pyproject's package discovery (namespaces on) must not pick up output folders
     import tomllib
     from setuptools import find_namespace_packages

@@ -111,7 +111,7 @@ def _announce_compilation() -> None:
     _COMPILED = True
     from ..runtime import numba_cache_is_warm
 
-    if not numba_cache_is_warm("_lsd_core"):
+    if not numba_cache_is_warm(grow_segments):
         logger.info(
             "First run: compiling plloc's line detector (numba, about 15 s on 2 cores); "
             "the result is cached for later runs."
