@@ -402,17 +402,46 @@ def _bounded(
 
 
 def _complete_all(
-    vls: list[_ViewLines], segs: list[np.ndarray], conf: LiftConfig
+    vls: list[_ViewLines], segs: list[np.ndarray], conf: LiftConfig, candidates: list[set[int]]
 ) -> list[list[tuple[int, int]]]:
-    """For each 3D segment, the best agreeing 2D line of every view (track completion)."""
+    """For each 3D segment, the best agreeing 2D line of each of its candidate views
+    (track completion)."""
     out: list[list[tuple[int, int]]] = [[] for _ in segs]
     if not segs:
         return out
     arr = np.array(segs)
-    for k, vl in enumerate(vls):
-        best, _ = agreeing_lines(vl, arr, conf)
-        for t in np.flatnonzero(best >= 0):
-            out[t].append((k, int(best[t])))
+    by_view: dict[int, list[int]] = {}
+    for t, cand in enumerate(candidates):
+        for k in cand:
+            by_view.setdefault(k, []).append(t)
+    for k in sorted(by_view):
+        sel = np.array(by_view[k], np.int64)
+        best, _ = agreeing_lines(vls[k], arr[sel], conf)
+        for t, b in zip(sel, best, strict=True):
+            if b >= 0:
+                out[t].append((k, int(b)))
+    for o in out:
+        o.sort()
+    return out
+
+
+def _neighbours(line_matches: dict, n: int, hops: int = 2) -> list[np.ndarray]:
+    """Per view, the views within ``hops`` image pairs of it (pairs of the line matches),
+    itself excluded. Two hops: views that see an edge from far apart are rarely paired
+    directly (castle-P19: one hop kept 378 of the 595 lines, 359 of the 542 confirmed), and
+    the number of voting views stays bounded by the pairing, not the collection."""
+    direct: list[set[int]] = [set() for _ in range(n)]
+    for a, b in line_matches:
+        direct[a].add(b)
+        direct[b].add(a)
+    out = []
+    for v in range(n):
+        reach, frontier = set(direct[v]), set(direct[v])
+        for _ in range(hops - 1):
+            frontier = set().union(*(direct[u] for u in frontier)) - reach - {v} if frontier else set()
+            reach |= frontier
+        reach.discard(v)
+        out.append(np.array(sorted(reach), np.int64))
     return out
 
 
@@ -456,19 +485,32 @@ def lift_lines(
         return []
     vls = [_ViewLines(v) for v in views]
 
-    # multi-view scoring: all proposals at once, view by view
+    # multi-view scoring: view by view, each proposal in the views that neighbour its own
+    # (the image pairs of the line matches): linear in the number of views
+    adj = _neighbours(line_matches, len(views))
     nodes = sorted(props)
     flat = [(n, s, c) for n in nodes for s, c in props[n]]
     segs = np.array([s for _, s, _ in flat])
     owner = np.array([n[0] for n, _, _ in flat])
     score = np.zeros(len(flat))
-    agree = np.full((len(flat), len(views)), -1, np.int64)
+    hit_p, hit_v, hit_l = [], [], []
     for k, vl in enumerate(vls):
-        best, dist = agreeing_lines(vl, segs, conf)
-        best[owner == k] = -1  # a proposal's own view does not vote for it
-        agree[:, k] = best
-        score += np.where(best >= 0, 1.0 - dist / max(conf.score_dist, 1e-9), 0.0)
-    nviews = (agree >= 0).sum(1)
+        sel = np.flatnonzero(np.isin(owner, adj[k]))  # never the proposal's own view
+        if len(sel) == 0:
+            continue
+        best, dist = agreeing_lines(vl, segs[sel], conf)
+        ok = best >= 0
+        hit_p.append(sel[ok])
+        hit_v.append(np.full(int(ok.sum()), k, np.int64))
+        hit_l.append(best[ok])
+        score[sel[ok]] += 1.0 - dist[ok] / max(conf.score_dist, 1e-9)
+    hp = np.concatenate(hit_p) if hit_p else np.zeros(0, np.int64)
+    order = np.argsort(hp, kind="stable")
+    hp = hp[order]
+    hv = (np.concatenate(hit_v) if hit_v else np.zeros(0, np.int64))[order]
+    hl = (np.concatenate(hit_l) if hit_l else np.zeros(0, np.int64))[order]
+    first = np.searchsorted(hp, np.arange(len(flat) + 1))  # CSR: agreements of proposal j
+    nviews = np.diff(first)
     start = 0
     best_of: dict[tuple[int, int], int] = {}
     for n in nodes:
@@ -483,8 +525,8 @@ def lift_lines(
     for n in sorted(best_of, key=lambda m: -score[best_of[m]]):
         j = best_of[n]
         uf.find(n)
-        for k in np.flatnonzero(agree[j] >= 0):
-            uf.union_if_disjoint(n, (int(k), int(agree[j, k])))
+        for q in range(first[j], first[j + 1]):
+            uf.union_if_disjoint(n, (int(hv[q]), int(hl[q])))
     groups: dict = {}
     for n in best_of:
         groups.setdefault(uf.find(n), []).append(n)
@@ -496,9 +538,14 @@ def lift_lines(
         c, d = _fit_line(pts, w)
         seg = _bounded(views, members, c, d, conf)
         if seg is not None:
-            fitted.append((c, d, seg))
+            near = set()
+            for img, _ in members:  # completion searches the members' views and their neighbours
+                near.add(img)
+                near.update(adj[img].tolist())
+            fitted.append((c, d, seg, near))
     tracks = []
-    for (c, d, _), sup in zip(fitted, _complete_all(vls, [f[2] for f in fitted], conf), strict=True):
+    completed = _complete_all(vls, [f[2] for f in fitted], conf, [f[3] for f in fitted])
+    for (c, d, _, _), sup in zip(fitted, completed, strict=True):
         if len({i for i, _ in sup}) < conf.min_views:
             continue
         seg = _bounded(views, sup, c, d, conf)
