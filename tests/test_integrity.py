@@ -55,6 +55,15 @@ def test_weights_are_identified_by_content_not_name(images, tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+def test_features_identity_records_resolved_defaults(random_checkpoint):
+    # an option left at its default (None) must still identify the value it resolved to,
+    # or a features file made under an earlier default would be reused after it changed
+    model = plloc.load_model(random_checkpoint, max_keypoints=16)
+    assert model.describe()["nms_radius"] == model.nms_radius == 2
+    other = plloc.load_model(random_checkpoint, max_keypoints=16, nms_radius=3)
+    assert extract.features_identity(other) != extract.features_identity(model)
+
+
 def test_matches_of_re_extracted_features_are_not_reused(images, tmp_path):
     a = other_checkpoint(tmp_path / "a.pt", 1)
     b = other_checkpoint(tmp_path / "b.pt", 2)

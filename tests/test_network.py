@@ -245,6 +245,9 @@ def test_fast_cpu_paths_match_the_reference():
         for k in ("heatmap", "features", "distance_field"):
             assert torch.allclose(getattr(ref, k).float(), getattr(out, k).float(), atol=2e-4), k
         xc = x.contiguous(memory_format=torch.channels_last)
+        out_cl = fused.to(memory_format=torch.channels_last).forward_dense(xc)  # the fp32 CPU default
+        for k in ("heatmap", "features", "distance_field"):
+            assert torch.allclose(getattr(ref, k).float(), getattr(out_cl, k).float(), atol=2e-4), k
         n_cl, f_cl = net.to(memory_format=torch.channels_last), fused.to(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             U.FUSED_NORMALIZE = False  # the eager bf16 path: no folding, torch's ops
@@ -268,3 +271,17 @@ def test_fast_cpu_paths_match_the_reference():
         finally:
             U.SDDH_BF16_GEMM = True
     assert (d_bf * d_32).sum(1).min() > 0.995 and (d_bf * d_32).sum(1).median() > 0.999
+
+
+def test_auto_precision_uses_bf16_only_on_bf16_hardware(monkeypatch, random_checkpoint):
+    """Emulated bf16 (AVX-512 without BF16) is slower than fp32: 'auto' must not pick it."""
+    import plloc.extractor as E
+
+    monkeypatch.setattr(E, "cpu_has_native_bf16", lambda: False)
+    assert not plloc.load_model(random_checkpoint, device="cpu").use_bf16
+    if E.cpu_supports_bf16():
+        with pytest.warns(UserWarning, match="emulated"):
+            assert plloc.load_model(random_checkpoint, device="cpu", precision="bf16").use_bf16
+        monkeypatch.setattr(E, "cpu_has_native_bf16", lambda: True)
+        assert plloc.load_model(random_checkpoint, device="cpu").use_bf16
+    assert not plloc.load_model(random_checkpoint, device="cpu", precision="fp32").use_bf16

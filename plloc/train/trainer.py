@@ -134,9 +134,9 @@ def _autocast(device: torch.device, precision: str):
     if precision == "fp32":
         return contextlib.nullcontext()
     if device.type == "cpu":
-        from ..extractor import cpu_supports_bf16
+        from ..extractor import cpu_has_native_bf16
 
-        if precision == "auto" and not cpu_supports_bf16():
+        if precision == "auto" and not cpu_has_native_bf16():
             return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
 
