@@ -132,7 +132,7 @@ def main() -> None:
     args = ap.parse_args()
     import torch
 
-    from plloc.extractor import cpu_supports_bf16, load_model
+    from plloc.extractor import cpu_has_native_bf16, cpu_supports_bf16, load_model
     from plloc.lines import detect_lines
     from plloc.models.upal import UPAL
 
@@ -174,13 +174,16 @@ def main() -> None:
     x = torch.rand(1, 3, 800, 800)
     with torch.inference_mode():
         t32 = timeit(lambda: net.forward_dense(x), max(3, args.repeats // 2))
-        msg = f"network forward 800x800 (random init, unfused): fp32 {t32:.0f} ms"
+        msg = f"network forward 800x800 (random init): fp32 unfused NCHW {t32:.0f} ms"
+        fused = net.fused().to(memory_format=torch.channels_last)
+        xc = x.contiguous(memory_format=torch.channels_last)
+        tf = timeit(lambda: fused.forward_dense(xc), max(3, args.repeats // 2))
+        msg += f"; fp32 channels_last + BN folding {tf:.0f} ms ({t32 / tf:.1f}x faster)"
         if cpu_supports_bf16():
-            fused = net.fused().to(memory_format=torch.channels_last)
-            xc = x.contiguous(memory_format=torch.channels_last)
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 t16 = timeit(lambda: fused.forward_dense(xc), args.repeats)
-            msg += f"; bf16 + channels_last + BN folding {t16:.0f} ms ({t32 / t16:.1f}x faster)"
+            kind = "native" if cpu_has_native_bf16() else "emulated: no BF16 hardware"
+            msg += f"; bf16 ({kind}) {t16:.0f} ms ({t32 / t16:.1f}x faster)"
     print(msg)
     big = max(args.sizes, key=lambda s: np.prod([int(v) for v in s.split("x")]))
     print(f"peak memory of one extraction at {big} (fresh process): {peak_memory(big, args.weights):.0f} MB")
