@@ -66,9 +66,12 @@ def main() -> None:
     ap.add_argument("--side", type=int, default=800)
     ap.add_argument("--max-keypoints", type=int, default=1024)
     ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
+    ap.add_argument("--nms", type=int, default=None, help="DKD NMS radius of the model (default: plloc's)")
     args = ap.parse_args()
     models = {
-        "model": plloc.load_model(args.weights, max_keypoints=args.max_keypoints, precision=args.precision),
+        "model": plloc.load_model(
+            args.weights, max_keypoints=args.max_keypoints, precision=args.precision, nms_radius=args.nms
+        ),
         "ALIKED-n16": plloc.load_model(
             args.reference, max_keypoints=args.max_keypoints, precision=args.precision
         ),
