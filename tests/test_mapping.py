@@ -2,6 +2,7 @@
 
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -368,3 +369,19 @@ def test_download_scripts_know_the_published_files():
     assert set(dl.HLOC_GT) == {"7scenes_sfm_triangulated.zip", "7scenes_densevlad_retrieval_top_10.zip"}
     url = dl.gdrive_url(dl.HLOC_GT["7scenes_sfm_triangulated.zip"])
     assert url.startswith("https://drive.usercontent.google.com/download?id=1cu6KUR7") and "confirm=t" in url
+
+
+def test_top_view_survives_far_outliers(tmp_path):
+    """A stray 3D point, line or camera far from the map (seen in an SfM run of 50 views)
+    overflowed OpenCV's int32 drawing coordinates and crashed the export."""
+    from plloc.mapping.export import top_view_png
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3))
+    pts[0], pts[1] = [1e12, 0, 0], [np.nan, 0, 0]
+    segs = rng.normal(size=(50, 2, 3))
+    segs[0, 1] = [0, 1e12, 0]
+    cams = [np.c_[np.eye(3), [0, 0, 5]], np.c_[np.eye(3), [1e12, 0, 0]]]
+    path = top_view_png(tmp_path / "t.png", pts, segs, cams)
+    img = cv2.imread(str(path))
+    assert img.shape == (1000, 1000, 3) and (img < 200).any()  # the inliers are drawn

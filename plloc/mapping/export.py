@@ -213,6 +213,7 @@ def top_view_png(
     """
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     segs = np.asarray(segments, np.float64).reshape(-1, 2, 3)
+    pts, segs = pts[np.isfinite(pts).all(1)], segs[np.isfinite(segs).all(axis=(1, 2))]
     cams = [np.asarray(c, np.float64) for c in (cameras or [])]
     centers = np.array([-c[:, :3].T @ c[:, 3] for c in cams]).reshape(-1, 3)
     mapp = np.concatenate([pts, segs.reshape(-1, 3)])
@@ -248,19 +249,31 @@ def top_view_png(
 
     def to_px(x):
         p = (proj(x) - lo) * scale + offset
-        return np.round(np.c_[p[:, 0], size - p[:, 1]] * 16).astype(np.int64)  # y up, 4-bit subpixel
+        return np.round(np.c_[p[:, 0], size - p[:, 1]] * 16)  # y up, 4-bit subpixel (float: NaN-safe)
 
     canvas = np.full((size, size, 3), 255, np.uint8)
     grey, green, red = (150, 150, 150), (40, 150, 40), (40, 40, 220)
-    for p in to_px(pts):
+    # far outliers (outside the framed percentiles) would overflow OpenCV's int32 coordinates:
+    # points off the canvas are not drawn, lines and cameras only within a few canvas sizes
+    lim = 4 * size * 16
+
+    def drawable(q: np.ndarray) -> np.ndarray:  # ... x k x 2 -> which rows are within lim
+        return (np.abs(q) < lim).all(axis=(-1, -2))  # False for NaN
+
+    q = to_px(pts)
+    for p in q[((q >= 0) & (q < size * 16)).all(1)]:
         cv2.circle(canvas, (int(p[0]), int(p[1])), 16, grey, -1, cv2.LINE_AA, 4)
-    for a_, b_ in to_px(segs.reshape(-1, 3)).reshape(-1, 2, 2):
+    q = to_px(segs.reshape(-1, 3)).reshape(-1, 2, 2)
+    for a_, b_ in q[drawable(q)]:
         cv2.line(canvas, tuple(map(int, a_)), tuple(map(int, b_)), green, 1, cv2.LINE_AA, 4)
     flen = 0.04 * span
     for c, ctr in zip(cams, centers, strict=True):
         d, r = c[2, :3], c[0, :3]
         corners = [ctr + flen * (d + s * 0.6 * r) for s in (-1, 1)]
-        pc, p0, p1 = (tuple(map(int, v)) for v in to_px(np.stack([ctr, *corners])))
+        q = to_px(np.stack([ctr, *corners]))
+        if not drawable(q[None])[0]:
+            continue
+        pc, p0, p1 = (tuple(map(int, v)) for v in q)
         for x0, x1 in ((pc, p0), (pc, p1), (p0, p1)):
             cv2.line(canvas, x0, x1, red, 1, cv2.LINE_AA, 4)
     font = cv2.FONT_HERSHEY_SIMPLEX
