@@ -50,7 +50,7 @@ def run_one(images: Path, out: Path, num_matched: int) -> dict:
     import plloc
     from plloc import extract, match
     from plloc.io import FeatureFile
-    from plloc.mapping.reconstruction import reconstruct
+    from plloc.mapping.reconstruction import auto_pairs_exhaustive, reconstruct
     from plloc.pairs import exhaustive_pairs, retrieval_pairs, write_pairs
 
     row = {}
@@ -62,7 +62,7 @@ def run_one(images: Path, out: Path, num_matched: int) -> dict:
     t = time.perf_counter()
     with FeatureFile(feats) as ff:
         desc = {n: ff.read(n).descriptors for n in names}
-    exhaustive = len(names) - 1 <= 2 * num_matched  # reconstruct's "auto" rule
+    exhaustive = auto_pairs_exhaustive(len(names), num_matched)
     pairs = exhaustive_pairs(names) if exhaustive else retrieval_pairs(desc, num_matched)
     write_pairs(out / "pairs.txt", pairs)
     row["pairs_s"], row["pairs"] = time.perf_counter() - t, len(pairs)

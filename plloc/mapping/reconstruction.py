@@ -31,6 +31,12 @@ from .triangulation import TriangulationResult, lift_scene_lines, read_pair_matc
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
 
 
+def auto_pairs_exhaustive(num_images: int, num_matched: int) -> bool:
+    """``pairs="auto"``: exhaustive while it means at most ``num_matched`` pairs per image
+    (up to 2 x num_matched + 1 images), retrieval above."""
+    return num_images - 1 <= 2 * num_matched
+
+
 @dataclass(frozen=True)
 class ReconstructionConfig:
     """Options of unknown-pose SfM (``plloc reconstruct``)."""
@@ -123,7 +129,9 @@ def reconstruct(
     feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
     with FeatureFile(feats) as ff:
         names = [n for n in names if n in ff.entries]  # unreadable images were skipped with a warning
-    if conf.pairs == "exhaustive" or (conf.pairs == "auto" and len(names) - 1 <= 2 * conf.num_matched):
+    if conf.pairs == "exhaustive" or (
+        conf.pairs == "auto" and auto_pairs_exhaustive(len(names), conf.num_matched)
+    ):
         pairs = exhaustive_pairs(names)
     else:
         with FeatureFile(feats) as ff:

@@ -18,11 +18,11 @@ from torch import nn
 
 from .deform import DeformConv3x3
 
-DF_RADIUS = 5.0
+DF_RADIUS = 5.0  # r: the distance field is predicted in (0, r] pixels
 # SDDH's GEMMs in bf16 when the feature map is bf16 (CPU inference)
 SDDH_BF16_GEMM = True
 # CPU bf16 inference: upsampling, concatenation and normalisation of Fn in one numba pass
-FUSED_NORMALIZE = True  # r: the distance field is predicted in (0, r] pixels
+FUSED_NORMALIZE = True
 
 
 def _c3(cin: int, cout: int, bias: bool = False) -> nn.Conv2d:
@@ -472,21 +472,16 @@ class UPAL(nn.Module):
             fn_full, norm = self.encoder_backbone.normalized(image)
             heat = self.keypoint_and_junction_branch(fn_full, scale=norm)
             fn = fn_full[crop]
-            heat = heat[crop].float()
-            df = None
-            if self.distance_field_branch is not None:
-                y = self.distance_field_branch(fn).float()
-                df = DF_RADIUS * torch.exp(-y)
-            return DenseOutput(heatmap=heat, features=fn, distance_field=df)
-        feats = self.encoder_backbone(image)
-        heat = self.keypoint_and_junction_branch(feats)
-        # Fn stays in the compute dtype and memory layout: converting the 128-channel
-        # full-resolution map costs more than the whole encoder on a CPU.
-        if torch.is_grad_enabled():
-            fn = F.normalize(feats[crop], p=2, dim=1)
-        else:  # the same values, divided in place (feats is not used again)
-            fn = feats[crop]
-            fn = fn.div_(torch.linalg.vector_norm(fn, dim=1, keepdim=True).clamp_min_(1e-12))
+        else:
+            feats = self.encoder_backbone(image)
+            heat = self.keypoint_and_junction_branch(feats)
+            # Fn stays in the compute dtype and memory layout: converting the 128-channel
+            # full-resolution map costs more than the whole encoder on a CPU.
+            if torch.is_grad_enabled():
+                fn = F.normalize(feats[crop], p=2, dim=1)
+            else:  # the same values, divided in place (feats is not used again)
+                fn = feats[crop]
+                fn = fn.div_(torch.linalg.vector_norm(fn, dim=1, keepdim=True).clamp_min_(1e-12))
         heat = heat[crop].float()
         df = None
         if self.distance_field_branch is not None:
