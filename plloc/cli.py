@@ -315,6 +315,7 @@ def _read_retrieval(path) -> dict[str, list[str]]:
 
 def _cmd_localize(args: argparse.Namespace) -> int:
     from .localization import LocalizationConfig, format_table
+    from .runtime import format_stages, stage_log
 
     conf = from_arguments(LocalizationConfig, args)
     if args.scene:
@@ -338,7 +339,8 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             retrieval=retrieval,
         )
         print(format_table(table))
-        print(f"Poses written to {output}")
+        print(format_stages(stage_log()))
+        print(f"Poses written to {output} (stage times: timings.json)")
         return 0
     if not (args.map and args.queries and args.intrinsics):
         raise ValueError("Give --scene NAME (7-Scenes), or --map DIR --queries DIR --intrinsics FILE.")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -149,7 +150,7 @@ class LocalizationMap:
         if name not in cache:
             f = self.features[name]
             kp = np.flatnonzero(self.point_ids[name] >= 0)
-            ln = np.array(sorted(li for (n, li) in self.line_segments if n == name), np.int64)
+            ln = np.array(sorted(self._lines_by_image().get(name, ())), np.int64)
             sub = Features(
                 f.keypoints[kp], f.keypoint_scores[kp], f.descriptors[kp],
                 f.lines[ln].reshape(-1, 2, 2), f.line_scores[ln],
@@ -158,6 +159,17 @@ class LocalizationMap:
             )  # fmt: skip
             cache[name] = (sub, kp, ln)
         return cache[name]
+
+    def _lines_by_image(self) -> dict[str, list[int]]:
+        """Image -> indices of its 2D lines that have a 3D line (built once: scanning every
+        segment per database image was quadratic in the map's size)."""
+        index = self.__dict__.get("_by_image")
+        if index is None:
+            index = {}
+            for n, li in self.line_segments:
+                index.setdefault(n, []).append(li)
+            self.__dict__["_by_image"] = index
+        return index
 
     def retrieve(self, feats: Features, k: int) -> list[str]:
         return self.vlad.top_k(self.vlad.encode(feats.descriptors), self.global_desc, self.names, k)
@@ -236,18 +248,29 @@ def localize_one(
     """Pose of one query image (RGB array) with its camera (COLMAP dict)."""
     conf = config or LocalizationConfig()
     feats = feats if feats is not None else model.extract(image)
+    corr = _query_correspondences(lmap, feats, conf, db_names)
+    return corr if isinstance(corr, PoseResult) else _pose(corr, camera, conf, conf.use_lines)
+
+
+def _query_correspondences(lmap, feats, conf, db_names):
+    """The 2D-3D correspondences of a query, or a failed result when no retrieved image is
+    in the map."""
     db = db_names if db_names is not None else lmap.retrieve(feats, conf.num_retrieved)
     db = [n for n in db if n in lmap.features]
     if not db:
         return PoseResult("failed", "no retrieved image is in the map")
-    p2, p3, l2, l3 = correspondences(feats, lmap, db, mapped_only=conf.mapped_only)
+    return correspondences(feats, lmap, db, mapped_only=conf.mapped_only)
+
+
+def _pose(corr, camera: dict, conf: LocalizationConfig, use_lines: bool) -> PoseResult:
+    p2, p3, l2, l3 = corr
     opts = {
         "max_point_error": conf.max_point_error,
         "max_line_error": conf.max_line_error,
         "min_inliers": conf.min_inliers,
         "min_inlier_ratio": conf.min_inlier_ratio,
     }
-    if conf.use_lines and len(l2):
+    if use_lines and len(l2):
         return estimate_pose(p2, p3, camera, l2, l3, **opts)
     return estimate_pose(p2, p3, camera, **opts)
 
@@ -268,29 +291,63 @@ def localize(
     reported as failed (with the reason) and the others go on. ``features``: query
     features already extracted (name -> Features), reused instead of extracting again.
     """
+    conf = config or LocalizationConfig.from_dict(options)
+    return localize_variants(model, lmap, queries, cameras, {"": conf.use_lines}, retrieval, conf, features)[
+        ""
+    ]
+
+
+def localize_variants(
+    model: Extractor,
+    lmap: LocalizationMap,
+    queries: dict[str, np.ndarray | str | Path],
+    cameras: dict[str, dict],
+    variants: dict[str, bool],
+    retrieval: dict[str, list[str]] | None = None,
+    config: LocalizationConfig | None = None,
+    features: dict[str, Features] | None = None,
+    timings: dict[str, float] | None = None,
+) -> dict[str, dict[str, PoseResult]]:
+    """``localize`` with several pose solvers per query (``variants``: label -> use lines),
+    from one extraction and one matching of each query: label -> query -> result.
+    ``timings`` (optional) accumulates the seconds spent in ``extract``, ``match`` and
+    ``pose``. Queries are extracted one at a time (memory stays flat with their number)."""
     from .image import read_image
 
-    conf = config or LocalizationConfig.from_dict(options)
+    conf = config or LocalizationConfig()
     missing = sorted(set(queries) - set(cameras))
     if missing:
         raise ValueError(f"{len(missing)} query image(s) have no camera: {missing[:5]}.")
-    out = {}
+    out: dict[str, dict[str, PoseResult]] = {label: {} for label in variants}
+    clock = timings if timings is not None else {}
+    for key in ("extract", "match", "pose"):
+        clock.setdefault(key, 0.0)
     for name in tqdm(sorted(queries), desc="localize", unit="query"):
         feats = (features or {}).get(name)
+        t = time.perf_counter()
         try:
-            img = queries[name]
             if feats is None:
+                img = queries[name]
                 img = read_image(img) if isinstance(img, (str, Path)) else img
                 h, w = img.shape[:2]
+                check_camera(cameras[name], (w, h), where=f"query {name}")
+                feats = model.extract(img)
             else:
-                w, h = feats.image_size
-            check_camera(cameras[name], (w, h), where=f"query {name}")
+                check_camera(cameras[name], tuple(feats.image_size), where=f"query {name}")
         except (FileNotFoundError, ValueError) as e:
             logger.warning("Query %s failed: %s", name, e)
-            out[name] = PoseResult("failed", str(e).replace("\n", " "))
+            for res in out.values():
+                res[name] = PoseResult("failed", str(e).replace("\n", " "))
             continue
-        db = retrieval.get(name) if retrieval else None
-        out[name] = localize_one(model, lmap, img, cameras[name], conf, db_names=db, feats=feats)
+        clock["extract"] += time.perf_counter() - t
+        t = time.perf_counter()
+        corr = _query_correspondences(lmap, feats, conf, retrieval.get(name) if retrieval else None)
+        clock["match"] += time.perf_counter() - t
+        t = time.perf_counter()
+        for label, use_lines in variants.items():
+            failed = isinstance(corr, PoseResult)
+            out[label][name] = corr if failed else _pose(corr, cameras[name], conf, use_lines)
+        clock["pose"] += time.perf_counter() - t
     return out
 
 

@@ -20,12 +20,25 @@ class VLAD:
     ) -> VLAD:
         from scipy.cluster.vq import kmeans2
 
-        data = np.concatenate([d for d in descriptors if len(d)]).astype(np.float32)
-        if len(data) < k:
-            raise ValueError(f"Need at least {k} descriptors to learn a VLAD vocabulary, got {len(data)}.")
+        parts = [d for d in descriptors if len(d)]
+        sizes = np.array([len(d) for d in parts], np.int64)
+        total = int(sizes.sum())
+        if total < k:
+            raise ValueError(f"Need at least {k} descriptors to learn a VLAD vocabulary, got {total}.")
         rng = np.random.default_rng(seed)
-        if len(data) > max_samples:
-            data = data[rng.choice(len(data), max_samples, replace=False)]
+        if total > max_samples:  # the rows of the concatenation, gathered without building it
+            rows = rng.choice(total, max_samples, replace=False)
+            offsets = np.concatenate([[0], np.cumsum(sizes)])
+            part = np.searchsorted(offsets, rows, side="right") - 1
+            data = np.empty((len(rows), parts[0].shape[1]), np.float32)
+            order = np.argsort(part, kind="stable")
+            bounds = np.searchsorted(part[order], np.arange(len(parts) + 1))
+            for q in range(len(parts)):
+                sel = order[bounds[q] : bounds[q + 1]]
+                if len(sel):
+                    data[sel] = parts[q][rows[sel] - offsets[q]]
+        else:
+            data = np.concatenate(parts).astype(np.float32)
         centers, _ = kmeans2(data.astype(np.float64), k, minit="++", seed=seed, iter=20)
         return cls(centers)
 

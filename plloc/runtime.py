@@ -11,6 +11,8 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import time
+from contextlib import contextmanager
 from pathlib import Path
 
 logger = logging.getLogger(__name__)
@@ -104,3 +106,64 @@ def set_threads(n: int | None) -> None:
     torch.set_num_threads(n)
     numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
     cv2.setNumThreads(n)
+
+
+_STAGES: list[dict] = []
+
+
+def peak_rss_mb() -> float | None:
+    """This process's peak resident memory so far (MB; None where the OS does not say)."""
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return None
+    kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return kb / 1024 / (1024 if sys.platform == "darwin" else 1)  # bytes on macOS
+
+
+def record_stage(name: str, seconds: float, count: int | None = None) -> None:
+    """Add a stage's wall time (and how many items it processed) to the stage log, with the
+    process's peak memory at its end."""
+    _STAGES.append(
+        {"stage": name, "seconds": round(seconds, 3), "count": count, "peak_rss_mb": peak_rss_mb()}
+    )
+
+
+@contextmanager
+def stage(name: str, count: int | None = None):
+    """``with stage("match", len(pairs)):`` times a block into the stage log."""
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        record_stage(name, time.perf_counter() - t, count)
+
+
+def stage_log(clear: bool = False) -> list[dict]:
+    """The stages recorded so far in this process (oldest first)."""
+    out = [dict(s) for s in _STAGES]
+    if clear:
+        _STAGES.clear()
+    return out
+
+
+def format_stages(stages: list[dict]) -> str:
+    """The stage log as a table: seconds, items, seconds per item, peak memory."""
+    rows = [f"{'stage':<28}{'seconds':>9}{'items':>8}{'s/item':>9}{'peak RSS MB':>13}"]
+    for s in stages:
+        n = s.get("count")
+        per = f"{s['seconds'] / n:.3f}" if n else "-"
+        mem = f"{s['peak_rss_mb']:.0f}" if s.get("peak_rss_mb") is not None else "-"
+        rows.append(f"{s['stage']:<28}{s['seconds']:>9.1f}{n if n is not None else '-':>8}{per:>9}{mem:>13}")
+    return "\n".join(rows)
+
+
+def write_stage_log(path: str | Path, stages: list[dict]) -> Path:
+    """The stage log as JSON (written to a temporary file, then renamed)."""
+    import json
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(stages, indent=1) + "\n")
+    os.replace(tmp, path)
+    return path

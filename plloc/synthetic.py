@@ -322,6 +322,31 @@ def _distort(img: np.ndarray, K: np.ndarray, distortion) -> np.ndarray:
     return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+_WORKER_SCENE: dict = {}
+
+
+def _init_worker(seed: int) -> None:
+    _WORKER_SCENE[seed] = make_scene(seed)  # built in each process, not pickled per frame
+
+
+def _write_frame(job) -> None:
+    """Render and write one 7-Scenes frame (colour, depth, then the pose file, which marks
+    the frame complete)."""
+    seed, K, R, t, width, height, prefix = job
+    scene = _WORKER_SCENE.get(seed) or _WORKER_SCENE.setdefault(seed, make_scene(seed))
+    img, depth = render(scene, K, R, t, width, height)
+    _write_png(prefix.with_name(prefix.name + ".color.png"), img)
+    _write_png(
+        prefix.with_name(prefix.name + ".depth.png"), np.clip(depth * 1000, 0, 65534).astype(np.uint16)
+    )
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R.T, -R.T @ t  # camera-to-world
+    pose = prefix.with_name(prefix.name + ".pose.txt")
+    tmp = pose.with_name(pose.name + ".tmp")
+    tmp.write_text("\n".join(" ".join(f"{v:.9e}" for v in r) for r in T) + "\n")
+    os.replace(tmp, pose)
+
+
 def write_7scenes(
     root: str | Path,
     seed: int = 0,
@@ -330,26 +355,41 @@ def write_7scenes(
     width: int = 640,
     height: int = 480,
     K: np.ndarray = DEFAULT_K,
+    workers: int = 1,
+    resume: bool = False,
 ) -> Path:
-    """A 7-Scenes-style scene folder (see module docstring). Returns ``root``."""
+    """A 7-Scenes-style scene folder (see module docstring). Returns ``root``.
+
+    workers: render frames in this many processes. resume: keep the frames a previous
+    call with the same arguments completed (their pose file exists) and render the rest.
+    """
     root = Path(root)
-    scene = make_scene(seed)
     seqs = {
         "seq-01": camera_path(n_train, seed),
         "seq-02": camera_path(n_test, seed + 1, radius=1.0, phase=0.07),
     }
+    jobs = []
     for seq, poses in seqs.items():
         d = root / seq
         d.mkdir(parents=True, exist_ok=True)
         for k, (R, t) in enumerate(poses):
-            img, depth = render(scene, K, R, t, width, height)
-            _write_png(d / f"frame-{k:06d}.color.png", img)
-            _write_png(d / f"frame-{k:06d}.depth.png", np.clip(depth * 1000, 0, 65534).astype(np.uint16))
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = R.T, -R.T @ t  # camera-to-world
-            (d / f"frame-{k:06d}.pose.txt").write_text(
-                "\n".join(" ".join(f"{v:.9e}" for v in r) for r in T) + "\n"
-            )
+            prefix = d / f"frame-{k:06d}"
+            if resume and prefix.with_name(prefix.name + ".pose.txt").is_file():
+                continue
+            jobs.append((seed, K, R, t, width, height, prefix))
+    if workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        from tqdm import tqdm
+
+        with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(seed,)) as pool:
+            for _ in tqdm(
+                pool.map(_write_frame, jobs, chunksize=8), total=len(jobs), desc="render", unit="frame"
+            ):
+                pass
+    else:
+        for job in jobs:
+            _write_frame(job)
     (root / "TrainSplit.txt").write_text("sequence1\n")
     (root / "TestSplit.txt").write_text("sequence2\n")
     (root / "intrinsics.txt").write_text(

@@ -48,6 +48,40 @@ def test_localize_synthetic_7scenes(tmp_path):
     poses = (out / "poses_points_lines.txt").read_text().splitlines()
     assert len(poses) == 6 and len(poses[0].split()) == 8
     assert (out / "map" / "lines.obj").is_file()
+    # the stage table (printed and in timings.json): every stage, with its item count
+    import json
+
+    stages = {s["stage"]: s for s in json.loads((out / "timings.json").read_text())}
+    assert stages["map features"]["count"] == 14 and stages["query features"]["count"] == 6
+    for need in ("map matching", "COLMAP triangulation", "line lifting", "map load + VLAD", "query poses"):
+        assert stages[need]["seconds"] >= 0 and stages[need]["peak_rss_mb"] > 0
+    assert "query matching" in proc.stdout and "peak RSS MB" in proc.stdout
+
+    # one matching per query for both pose solvers gives the poses of two separate runs
+    from plloc import load_model
+    from plloc.localization import LocalizationConfig, LocalizationMap, localize, localize_variants
+    from plloc.synthetic import DEFAULT_K
+
+    lmap = LocalizationMap.load(out / "map")
+    by_image = {}
+    for n, li in lmap.line_segments:
+        by_image.setdefault(n, set()).add(li)
+    for n in lmap.names:
+        assert set(lmap.mapped(n)[2].tolist()) == by_image.get(n, set())
+    model = load_model(max_keypoints=1024)
+    qs = {n: root / "synth" / n for n in ("seq-02/frame-000001.color.png", "seq-02/frame-000004.color.png")}
+    cam = {"model": "PINHOLE", "width": 640, "height": 480,
+           "params": [DEFAULT_K[0, 0], DEFAULT_K[1, 1], DEFAULT_K[0, 2], DEFAULT_K[1, 2]]}  # fmt: skip
+    cams = dict.fromkeys(qs, cam)
+    clock = {}
+    both = localize_variants(model, lmap, qs, cams, {"p": False, "pl": True}, timings=clock)
+    assert set(clock) == {"extract", "match", "pose"} and clock["extract"] > 0
+    for label, use_lines in (("p", False), ("pl", True)):
+        alone = localize(model, lmap, qs, cams, config=LocalizationConfig(use_lines=use_lines))
+        for n in qs:
+            assert both[label][n].ok and alone[n].ok
+            np.testing.assert_allclose(both[label][n].t, alone[n].t, atol=1e-9)
+            assert both[label][n].num_point_inliers == alone[n].num_point_inliers
 
     # your own queries against the map: hloc-style intrinsics file, pose + status files
     names = ["seq-02/frame-000000.color.png", "seq-02/frame-000003.color.png"]

@@ -385,3 +385,68 @@ def test_top_view_survives_far_outliers(tmp_path):
     path = top_view_png(tmp_path / "t.png", pts, segs, cams)
     img = cv2.imread(str(path))
     assert img.shape == (1000, 1000, 3) and (img < 200).any()  # the inliers are drawn
+
+
+def _merge_tests_pass(seg_i, seg_j):
+    """The geometric tests of ``_merge_collinear`` for the pair (i, j), written out."""
+    u = (seg_i[1] - seg_i[0]) / np.linalg.norm(seg_i[1] - seg_i[0])
+    li, lj = (np.linalg.norm(s[1] - s[0]) for s in (seg_i, seg_j))
+    rel = seg_j.mean(0) - seg_i[0]
+    if np.linalg.norm(rel - (rel @ u) * u) > 0.02 * max(li, lj):
+        return False
+    t = (seg_j - seg_i[0]) @ u
+    return max(t.min(), 0) <= min(t.max(), li) + 0.1 * li
+
+
+def test_merge_candidates_hold_every_mergeable_pair():
+    """The k-d tree candidates of the collinear-track merge (linear in the number of tracks)
+    contain every pair the merge's own tests accept, in the order the all-pairs scan had."""
+    from plloc.mapping.lines3d import _merge_candidates, _ranges
+
+    rng = np.random.default_rng(0)
+    segs = []
+    for _ in range(60):  # edges cut into overlapping, touching and separate fragments
+        c, d = rng.uniform(-3, 3, 3), rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        length = rng.uniform(0.05, 2.0)
+        for _ in range(rng.integers(1, 6)):
+            a = rng.uniform(-0.3, 1.0) * length
+            b = a + rng.uniform(0.02, 1.2) * length
+            jitter = rng.normal(0, 0.002, (2, 3))
+            segs.append(np.stack([c + a * d, c + b * d]) + jitter)
+    segs = np.array(segs)
+    d = segs[:, 1] - segs[:, 0]
+    ln = np.linalg.norm(d, axis=1)
+    u = d / ln[:, None]
+    cand = _merge_candidates(segs.mean(1), ln, u, 2.0)
+    assert len(cand) and (np.diff(cand[:, 0]) >= 0).all()
+    assert [tuple(p) for p in cand] == sorted(tuple(p) for p in cand)
+    got = {tuple(p) for p in cand.tolist()}
+    cos = np.abs(u @ u.T) >= np.cos(np.radians(2.0))
+    want = set()
+    for i in range(len(segs)):
+        for j in range(i + 1, len(segs)):
+            if cos[i, j] and _merge_tests_pass(segs[i], segs[j]):
+                want.add((i, j))
+    assert len(want) > 20 and want <= got
+    assert len(got) < 0.05 * len(segs) ** 2  # a neighbourhood, not all pairs
+
+    starts, stops = np.array([2, 5, 9, 0]), np.array([4, 5, 12, 1])
+    assert _ranges(starts, stops).tolist() == [2, 3, 9, 10, 11, 0]
+
+
+def test_vlad_vocabulary_from_a_sample_equals_the_concatenated_sample():
+    """``VLAD.fit`` draws its k-means sample from the rows of all images' descriptors without
+    concatenating them (a 2000-image map: 2 GB); the sample, so the vocabulary, is the one
+    the concatenation gave (cached vocabularies stay valid)."""
+    from scipy.cluster.vq import kmeans2
+
+    from plloc.retrieval import VLAD
+
+    rng = np.random.default_rng(1)
+    descs = [rng.normal(size=(int(rng.integers(0, 300)), 16)).astype(np.float16) for _ in range(200)]
+    data = np.concatenate([x for x in descs if len(x)]).astype(np.float32)
+    pick = np.random.default_rng(0).choice(len(data), 5000, replace=False)
+    want, _ = kmeans2(data[pick].astype(np.float64), 8, minit="++", seed=0, iter=20)
+    got = VLAD.fit(descs, k=8, max_samples=5000).centers
+    np.testing.assert_allclose(got, want, atol=1e-6)

@@ -7,18 +7,15 @@ test frames and evaluates (points-only and points+lines side by side).
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
-from tqdm import tqdm
-
 from ..extractor import Extractor
-from ..image import read_image
-from ..localization import LocalizationConfig, LocalizationMap, evaluate, localize, write_results
+from ..localization import LocalizationConfig, LocalizationMap, evaluate, localize_variants, write_results
 from ..mapping.colmap import pose_matrix, subset_model
 from ..mapping.depth import read_depth_png
 from ..mapping.triangulation import triangulate_scene
 from ..pose import camera_dict
+from ..runtime import record_stage, stage, stage_log, write_stage_log
 from .sevenscenes import published_split, read_camera, read_split, reference_model, scene_dir
 
 
@@ -49,7 +46,8 @@ def build_map(
     else:
         train = read_split(root, scene, "Train")
         train = {n: p for k, (n, p) in enumerate(sorted(train.items())) if k % every == 0}
-        reference_model(train, read_camera(d), ref)
+        with stage("reference model", len(train)):
+            reference_model(train, read_camera(d), ref)
     depth = None
     if depth_dir is not None:
         depth_dir = Path(depth_dir)
@@ -89,8 +87,10 @@ def run(
     d = scene_dir(root, scene)
     output = Path(output)
     conf = config or LocalizationConfig()
+    stage_log(clear=True)
     map_dir = build_map(root, scene, output, model, every, depth_dir, overwrite, reference)
-    lmap = LocalizationMap.load(map_dir)
+    with stage("map load + VLAD"):
+        lmap = LocalizationMap.load(map_dir)
     if reference is not None:
         rec, _, test_names = published_split(reference)
         by_name = {im.name: im for im in rec.images.values()}
@@ -105,24 +105,14 @@ def run(
         if missing:
             raise ValueError(f"{len(missing)} test frame(s) have no retrieved images: {missing[:3]}.")
     queries = {n: d / n for n in test}
-    feats = {}
-    for n in tqdm(sorted(queries), desc="query features", unit="img"):
-        try:
-            feats[n] = model.extract(read_image(queries[n]))
-        except (FileNotFoundError, ValueError):
-            pass  # reported as a failed query by localize
+    variants = {"points": False, **({"points+lines": True} if lines else {})}
+    clock: dict[str, float] = {}
+    res = localize_variants(model, lmap, queries, cams, variants, retrieval, conf, timings=clock)
+    for key, label in (("extract", "query features"), ("match", "query matching"), ("pose", "query poses")):
+        record_stage(label, clock[key], len(queries))
     table = {}
-    variants = [("points", False)] + ([("points+lines", True)] if lines else [])
-    for label, use_lines in variants:
-        res = localize(
-            model,
-            lmap,
-            queries,
-            cams,
-            retrieval=retrieval,
-            config=replace(conf, use_lines=use_lines),
-            features=feats,
-        )
-        write_results(output / f"poses_{label.replace('+', '_')}.txt", res)
-        table[label] = evaluate(res, test)
+    for label in variants:
+        write_results(output / f"poses_{label.replace('+', '_')}.txt", res[label])
+        table[label] = evaluate(res[label], test)
+    write_stage_log(output / "timings.json", stage_log())
     return table

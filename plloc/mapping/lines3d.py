@@ -445,6 +445,15 @@ def _neighbours(line_matches: dict, n: int, hops: int = 2) -> list[np.ndarray]:
     return out
 
 
+def _ranges(starts: np.ndarray, stops: np.ndarray) -> np.ndarray:
+    """The concatenation of ``arange(a, b)`` over (a, b) in zip(starts, stops)."""
+    lens = np.maximum(np.asarray(stops, np.int64) - starts, 0)
+    if lens.sum() == 0:
+        return np.zeros(0, np.int64)
+    offs = np.repeat(np.asarray(starts, np.int64) - np.cumsum(lens) + lens, lens)
+    return offs + np.arange(int(lens.sum()))
+
+
 def _collect_proposals(views, line_matches, conf, guided):
     """Node (image, line) -> list of (segment, conditioning)."""
     props: dict[tuple[int, int], list[tuple[np.ndarray, float]]] = {}
@@ -494,8 +503,10 @@ def lift_lines(
     owner = np.array([n[0] for n, _, _ in flat])
     score = np.zeros(len(flat))
     hit_p, hit_v, hit_l = [], [], []
+    # proposals are sorted by their view: view u owns proposals by_owner[u]:by_owner[u + 1]
+    by_owner = np.searchsorted(owner, np.arange(len(views) + 1))
     for k, vl in enumerate(vls):
-        sel = np.flatnonzero(np.isin(owner, adj[k]))  # never the proposal's own view
+        sel = _ranges(by_owner[adj[k]], by_owner[adj[k] + 1])  # never the proposal's own view
         if len(sel) == 0:
             continue
         best, dist = agreeing_lines(vl, segs[sel], conf)
@@ -630,6 +641,27 @@ def _support_ok(view: View, seg: np.ndarray, li: int, conf: LiftConfig) -> bool:
     return bool(dist[0] <= conf.max_reproj and ang[0] <= conf.max_angle and ov[0] and sharp)
 
 
+def _merge_candidates(mid: np.ndarray, ln: np.ndarray, u: np.ndarray, max_angle: float) -> np.ndarray:
+    """Pairs (i < j, in lexicographic order) of near-parallel segments whose midpoints are
+    close enough for ``_merge_collinear``'s tests to pass: those tests (j's midpoint within
+    0.02 max(len) of i's line, j's span within i's extended by 0.1 len_i) imply
+    ``|mid_i - mid_j| <= 0.6 len_i + 0.5 len_j + 0.02 max(len) <= 0.62 (len_i + len_j)``,
+    which for the shorter j of a pair is at most 1.24 len_i. A k-d tree finds them in
+    about linear time; an all-pairs angle matrix was quadratic in memory (50k tracks: 20 GB)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(mid)
+    near = tree.query_ball_point(mid, 1.24 * ln * (1 + 1e-9) + 1e-12)
+    cos_min = np.cos(np.radians(max_angle))
+    out = set()
+    for i, js in enumerate(near):
+        js = np.asarray(js, np.int64)
+        js = js[(js != i) & (ln[js] <= ln[i])]
+        js = js[np.abs(u[js] @ u[i]) >= cos_min]
+        out.update((min(i, j), max(i, j)) for j in js.tolist())
+    return np.array(sorted(out), np.int64).reshape(-1, 2)
+
+
 def _merge_collinear(views, vls, tracks: list[LineTrack], conf: LiftConfig) -> list[LineTrack]:
     """Merge tracks whose 3D segments are collinear and overlap, when every support of
     both agrees with the line refitted to their union."""
@@ -639,7 +671,6 @@ def _merge_collinear(views, vls, tracks: list[LineTrack], conf: LiftConfig) -> l
     d = segs[:, 1] - segs[:, 0]
     ln = np.maximum(np.linalg.norm(d, axis=1), 1e-12)
     u = d / ln[:, None]
-    cos = np.abs(u @ u.T)
     mid = segs.mean(1)
     parent = list(range(len(tracks)))
 
@@ -649,8 +680,7 @@ def _merge_collinear(views, vls, tracks: list[LineTrack], conf: LiftConfig) -> l
             x = parent[x]
         return x
 
-    cand = np.argwhere(np.triu(cos >= np.cos(np.radians(conf.merge_angle)), 1))
-    for i, j in cand:
+    for i, j in _merge_candidates(mid, ln, u, conf.merge_angle):
         # close in space: j's midpoint within 2 % of i's length from i's line, and overlapping
         rel = mid[j] - segs[i, 0]
         off = np.linalg.norm(rel - (rel @ u[i]) * u[i])

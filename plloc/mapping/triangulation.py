@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import shutil
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -30,6 +31,7 @@ from ..extractor import Extractor, load_model
 from ..geometry import sampson_error
 from ..io import FeatureFile, MatchFile, digest, feature_counts
 from ..pairs import pose_pairs, write_pairs
+from ..runtime import record_stage, stage
 from .colmap import (
     check_image_names,
     create_database,
@@ -228,7 +230,8 @@ def triangulate_scene(
     names = check_image_names(rec, images)
     if features is None:
         model = model or load_model(max_keypoints=2048)
-        feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
+        with stage("map features", len(names)):
+            feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
     else:
         feats = Path(features)
     with FeatureFile(feats) as ff:
@@ -245,14 +248,15 @@ def triangulate_scene(
         match_config = match_config or match.MatchConfig()
         if conf.guided and match_config.epipolar_threshold is None:
             match_config = replace(match_config, epipolar_threshold=conf.max_error)
-        matches = match.run(
-            feats,
-            pairs,
-            output / "matches.h5",
-            match_config,
-            overwrite=overwrite,
-            fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
-        )
+        with stage("map matching", len(pairs)):
+            matches = match.run(
+                feats,
+                pairs,
+                output / "matches.h5",
+                match_config,
+                overwrite=overwrite,
+                fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
+            )
     else:
         from ..io import match_entries
 
@@ -262,6 +266,7 @@ def triangulate_scene(
         if not pairs:
             raise ValueError(f"{matches} holds no pair of the reference model's images.")
     write_pairs(output / "pairs.txt", pairs)
+    t = time.perf_counter()
     pair_matches = read_pair_matches(by_name, feats, matches, pairs)  # validated before any write
     (output / "map.json").unlink(missing_ok=True)  # the map is inconsistent until rewritten
     db_path = output / "database.db"
@@ -270,11 +275,13 @@ def triangulate_scene(
         unmatched = verify_and_write(rec, db, feats, pair_matches, conf.max_error)
     finally:
         db.close()
+    record_stage("verify + database", time.perf_counter() - t, len(pairs))
     if unmatched:
         logger.warning("%d image(s) have no verified matches: %s", len(unmatched), unmatched[:5])
     tmp = output / "model.partial"
     shutil.rmtree(tmp, ignore_errors=True)
-    tri = triangulate(rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle)
+    with stage("COLMAP triangulation", len(names)):
+        tri = triangulate(rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle)
     if depth is not None:
         stats = correct_points_with_depth(tri, depth)
         logger.info("Depth correction: %s", stats)
@@ -289,11 +296,14 @@ def triangulate_scene(
         (output / stale).unlink(missing_ok=True)
     if conf.lines:
         lift = lift_config or LiftConfig()
-        tracks, views, vnames = lift_scene_lines(tri, feats, pair_matches, lift)
+        with stage("line lifting", len(names)):
+            tracks, views, vnames = lift_scene_lines(tri, feats, pair_matches, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
         lines_identity = {"stage": "lines", "model": model_digest(tri), "lift": asdict(lift)}
-        result.outputs = export_map(tri, tracks, views, vnames, output, lines_identity, images)
+        with stage("export", len(names)):
+            result.outputs = export_map(tri, tracks, views, vnames, output, lines_identity, images)
     else:
-        result.outputs = export_map(tri, [], [], [], output, None)
+        with stage("export", len(names)):
+            result.outputs = export_map(tri, [], [], [], output, None)
     result.outputs["map"] = write_map_identity(output, tri, feats, lines_identity)
     return result
