@@ -30,7 +30,8 @@ def parse_size(text: str) -> tuple[int, int]:
     try:
         a, b = (int(v) for v in text.split(":"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"sizes are TRAIN:TEST frame counts, e.g. 2000:1000, got {text!r}") from None
+        msg = f"sizes are TRAIN:TEST frame counts, e.g. 2000:1000, got {text!r}"
+        raise argparse.ArgumentTypeError(msg) from None
     if a < 2 or b < 1:
         raise argparse.ArgumentTypeError(f"need >= 2 training and >= 1 test frames, got {text!r}")
     return a, b

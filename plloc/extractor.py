@@ -294,6 +294,10 @@ class Extractor:
             "kind": self.kind,
             "extractor": self.config.to_dict(),
             "nms_radius": self.nms_radius,  # the resolved default, so a changed default is seen
+            # the resolved arithmetic: precision="auto" is bf16 on one CPU and fp32 on another,
+            # and their features differ (so do a GPU's): a cache from the other is not reused
+            "numerics": "bf16" if self.use_bf16 else "fp32",
+            "device": self.device.type,
             "lines": self.line_config.to_dict(),
             "distance_field": self.has_distance_field,
             "weights_sha256": self.weights_sha256,

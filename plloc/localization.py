@@ -307,11 +307,13 @@ def localize_variants(
     config: LocalizationConfig | None = None,
     features: dict[str, Features] | None = None,
     timings: dict[str, float] | None = None,
+    on_result=None,
 ) -> dict[str, dict[str, PoseResult]]:
     """``localize`` with several pose solvers per query (``variants``: label -> use lines),
     from one extraction and one matching of each query: label -> query -> result.
     ``timings`` (optional) accumulates the seconds spent in ``extract``, ``match`` and
-    ``pose``. Queries are extracted one at a time (memory stays flat with their number)."""
+    ``pose``; ``on_result(name, {label: result})`` is called after each query (e.g. to
+    journal it). Queries are extracted one at a time (memory stays flat with their number)."""
     from .image import read_image
 
     conf = config or LocalizationConfig()
@@ -338,6 +340,8 @@ def localize_variants(
             logger.warning("Query %s failed: %s", name, e)
             for res in out.values():
                 res[name] = PoseResult("failed", str(e).replace("\n", " "))
+            if on_result is not None:
+                on_result(name, {label: out[label][name] for label in variants})
             continue
         clock["extract"] += time.perf_counter() - t
         t = time.perf_counter()
@@ -348,6 +352,8 @@ def localize_variants(
             failed = isinstance(corr, PoseResult)
             out[label][name] = corr if failed else _pose(corr, cameras[name], conf, use_lines)
         clock["pose"] += time.perf_counter() - t
+        if on_result is not None:
+            on_result(name, {label: out[label][name] for label in variants})
     return out
 
 

@@ -8,6 +8,7 @@ import json
 import shutil
 import subprocess
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
 import cv2
@@ -62,6 +63,16 @@ def test_features_identity_records_resolved_defaults(random_checkpoint):
     assert model.describe()["nms_radius"] == model.nms_radius == 2
     other = plloc.load_model(random_checkpoint, max_keypoints=16, nms_radius=3)
     assert extract.features_identity(other) != extract.features_identity(model)
+    # precision "auto" resolves per machine (bf16 with bf16 hardware, else fp32): the
+    # identity names the arithmetic used, so features of the other arithmetic are not reused
+    assert model.describe()["numerics"] == ("bf16" if model.use_bf16 else "fp32")
+    fp32 = plloc.load_model(random_checkpoint, max_keypoints=16, precision="fp32")
+    from plloc.extractor import cpu_has_native_bf16
+
+    with pytest.warns(UserWarning) if not cpu_has_native_bf16() else nullcontext():
+        bf16 = plloc.load_model(random_checkpoint, max_keypoints=16, precision="bf16")
+    if bf16.use_bf16:
+        assert extract.features_identity(bf16) != extract.features_identity(fp32)
 
 
 def test_matches_of_re_extracted_features_are_not_reused(images, tmp_path):

@@ -56,6 +56,14 @@ def test_localize_synthetic_7scenes(tmp_path):
     for need in ("map matching", "COLMAP triangulation", "line lifting", "map load + VLAD", "query poses"):
         assert stages[need]["seconds"] >= 0 and stages[need]["peak_rss_mb"] > 0
     assert "query matching" in proc.stdout and "peak RSS MB" in proc.stdout
+    # a rerun takes the journaled queries (same map, model, options, images) instead of
+    # localizing them again, and writes the same poses
+    assert len((out / "queries.jsonl").read_text().splitlines()) == 6
+    first = (out / "poses_points_lines.txt").read_text()
+    plloc_cli("localize", "--scene", "synth", "--root", root, "-o", out, "--max-keypoints", 1024,
+              "--num-retrieved", 5)  # fmt: skip
+    stages = {s["stage"]: s for s in json.loads((out / "timings.json").read_text())}
+    assert stages["query features"]["count"] == 0 and (out / "poses_points_lines.txt").read_text() == first
 
     # one matching per query for both pose solvers gives the poses of two separate runs
     from plloc import load_model
@@ -221,3 +229,35 @@ def test_published_7scenes_protocol(tmp_path):
     for n in test:  # poses are in the shifted frame: the raw ones are 30 cm away
         if n in got:
             assert np.abs(got[n][4:] - shifted[n][:, 3]).max() < 0.05
+
+
+def test_query_journal_reuses_only_entries_of_the_same_inputs(tmp_path):
+    from plloc.datasets.localize_7scenes import QueryJournal
+    from plloc.pose import PoseResult
+
+    img = tmp_path / "q.png"
+    img.write_bytes(b"image one")
+    cam = {"model": "PINHOLE", "width": 640, "height": 480, "params": np.array([500.0, 500, 320, 240])}
+    path, ctx = tmp_path / "queries.jsonl", {"map": "abc", "config": {"num_retrieved": 10}}
+    j = QueryJournal(path, ctx)
+    k = j.key("q.png", img, cam, None)
+    R = np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0]
+    res = {"points": PoseResult("ok", "", R, np.array([0.1, 0.2, 1 / 3]), 120, 0),
+           "points+lines": PoseResult("failed", "too few inliers")}  # fmt: skip
+    j.add(k, res)
+    with open(path, "a") as f:
+        f.write('{"key": "cut by a kill", "resu')  # a half-written last line
+    j2 = QueryJournal(path, ctx)
+    got = j2.get(k, {"points": False, "points+lines": True})
+    assert got["points"].ok and np.array_equal(got["points"].R, R) and got["points"].t[2] == 1 / 3
+    assert got["points"].num_point_inliers == 120 and got["points+lines"].reason == "too few inliers"
+    assert j2.get(k, {"points": False}) is None  # other variants: localized again
+    other_ctx = QueryJournal(path, {**ctx, "config": {"num_retrieved": 5}})
+    assert other_ctx.key("q.png", img, cam, None) != k
+    assert j2.key("q.png", img, {**cam, "width": 800}, None) != k
+    assert j2.key("q.png", img, cam, ["db1.png"]) != k
+    img.write_bytes(b"image two")
+    assert j2.key("q.png", img, cam, None) != k
+    j2.keep_only([k])
+    assert len(path.read_text().splitlines()) == 1
+    assert QueryJournal(path, ctx, overwrite=True).entries == {} and not path.exists()

@@ -48,6 +48,17 @@ def test_write_7scenes_layout(tmp_path):
     T = np.loadtxt(root / "seq-01" / "frame-000000.pose.txt")
     assert T.shape == (4, 4) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
     assert (root / "TrainSplit.txt").read_text().strip() == "sequence1"
+    # a killed run resumes: a frame without its pose file (written last) is rendered again,
+    # in worker processes, to the same bytes; complete frames are left alone
+    files = sorted(p for p in root.rglob("frame-*") if p.is_file())
+    before = {p: p.read_bytes() for p in files}
+    kept = root / "seq-01" / "frame-000000.color.png"
+    stamp = kept.stat().st_mtime_ns
+    (root / "seq-01" / "frame-000001.pose.txt").unlink()
+    (root / "seq-01" / "frame-000001.color.png").write_bytes(b"half a png")
+    write_7scenes(root, n_train=2, n_test=1, width=160, height=120,
+                  K=DEFAULT_K * np.array([[0.25], [0.25], [1]]), workers=2, resume=True)  # fmt: skip
+    assert {p: p.read_bytes() for p in files} == before and kept.stat().st_mtime_ns == stamp
 
 
 def synthetic_lines(rng, n=40):

@@ -7,16 +7,92 @@ test frames and evaluates (points-only and points+lines side by side).
 
 from __future__ import annotations
 
+import json
+import logging
+import os
+from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
+
 from ..extractor import Extractor
+from ..io import digest, file_sha256
 from ..localization import LocalizationConfig, LocalizationMap, evaluate, localize_variants, write_results
 from ..mapping.colmap import pose_matrix, subset_model
 from ..mapping.depth import read_depth_png
 from ..mapping.triangulation import triangulate_scene
-from ..pose import camera_dict
+from ..pose import PoseResult, camera_dict
 from ..runtime import record_stage, stage, stage_log, write_stage_log
 from .sevenscenes import published_split, read_camera, read_split, reference_model, scene_dir
+
+logger = logging.getLogger(__name__)
+
+
+class QueryJournal:
+    """Per-query results of a run, appended as they come (``queries.jsonl``), so a killed run
+    resumes where it stopped. An entry is reused only under the key of the current inputs:
+    the map (``map.json``'s digest), the extractor, the localization options, the query's
+    image content (sha256), camera and retrieved images; anything else is localized again.
+    Inlier masks are not kept (the scene pipeline writes counts, not masks)."""
+
+    def __init__(self, path: Path, context: dict, overwrite: bool = False):
+        self.path = Path(path)
+        self.context = digest(context)
+        self.entries: dict[str, dict] = {}
+        if overwrite:
+            self.path.unlink(missing_ok=True)
+        elif self.path.is_file():
+            for line in self.path.read_text().splitlines():
+                try:  # a line cut by a kill is skipped
+                    rec = json.loads(line)
+                    self.entries[rec["key"]] = rec["results"]
+                except (ValueError, KeyError, TypeError):
+                    continue
+
+    def key(self, name: str, image: Path, camera: dict, retrieved: list[str] | None) -> str:
+        try:
+            sha = file_sha256(image)
+        except OSError:
+            sha = None  # unreadable: never matches a stored entry of a readable image
+        camera = {k: np.asarray(v).tolist() if isinstance(v, np.ndarray) else v for k, v in camera.items()}
+        return digest({"context": self.context, "name": name, "image": sha, "camera": camera,
+                       "retrieved": retrieved})  # fmt: skip
+
+    def get(self, key: str, variants) -> dict[str, PoseResult] | None:
+        rec = self.entries.get(key)
+        if rec is None or set(rec) != set(variants):
+            return None
+        out = {}
+        for label, r in rec.items():
+            R = None if r["R"] is None else np.array(r["R"], np.float64)
+            t = None if r["t"] is None else np.array(r["t"], np.float64)
+            out[label] = PoseResult(r["status"], r["reason"], R, t, r["points"], r["lines"])
+        return out
+
+    def add(self, key: str, results: dict[str, PoseResult]) -> None:
+        rec = {
+            label: {
+                "status": r.status,
+                "reason": r.reason,
+                "R": None if r.R is None else np.asarray(r.R, np.float64).tolist(),
+                "t": None if r.t is None else np.asarray(r.t, np.float64).tolist(),
+                "points": int(r.num_point_inliers),
+                "lines": int(r.num_line_inliers),
+            }  # fmt: skip
+            for label, r in results.items()
+        }
+        self.entries[key] = rec
+        with open(self.path, "a") as f:
+            f.write(json.dumps({"key": key, "results": rec}) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def keep_only(self, keys) -> None:
+        """Rewrite the journal with these entries only (those of the finished run)."""
+        rows = [json.dumps({"key": k, "results": self.entries[k]}) for k in keys if k in self.entries]
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        tmp.write_text("".join(r + "\n" for r in rows))
+        os.replace(tmp, self.path)
 
 
 def build_map(
@@ -106,10 +182,33 @@ def run(
             raise ValueError(f"{len(missing)} test frame(s) have no retrieved images: {missing[:3]}.")
     queries = {n: d / n for n in test}
     variants = {"points": False, **({"points+lines": True} if lines else {})}
+    journal = QueryJournal(
+        output / "queries.jsonl",
+        {"map": file_sha256(map_dir / "map.json"), "model": model.describe(), "config": asdict(conf)},
+        overwrite=overwrite,
+    )
+    keys = {n: journal.key(n, queries[n], cams[n], retrieval.get(n) if retrieval else None) for n in queries}
+    res = {label: {} for label in variants}
+    todo = {}
+    for n, q in queries.items():
+        done = journal.get(keys[n], variants)
+        if done is None:
+            todo[n] = q
+        for label in variants:
+            if done is not None:
+                res[label][n] = done[label]
+    if len(todo) < len(queries):
+        logger.info("%d of %d queries resumed from %s", len(queries) - len(todo), len(queries), journal.path)
     clock: dict[str, float] = {}
-    res = localize_variants(model, lmap, queries, cams, variants, retrieval, conf, timings=clock)
+    new = localize_variants(
+        model, lmap, todo, cams, variants, retrieval, conf, timings=clock,
+        on_result=lambda n, r: journal.add(keys[n], r),
+    )  # fmt: skip
+    for label in variants:
+        res[label].update(new[label])
+    journal.keep_only(keys.values())
     for key, label in (("extract", "query features"), ("match", "query matching"), ("pose", "query poses")):
-        record_stage(label, clock[key], len(queries))
+        record_stage(label, clock[key], len(todo))
     table = {}
     for label in variants:
         write_results(output / f"poses_{label.replace('+', '_')}.txt", res[label])
