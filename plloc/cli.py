@@ -639,7 +639,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="poses.txt (--map), or the output folder (--scene: outputs/7scenes/SCENE)",
     )
-    p.add_argument("--overwrite", action="store_true", help="with --scene: recompute the cached map features")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="with --scene: recompute the cached map features and query results",
+    )
     add_arguments(p, LocalizationConfig, title="localization")
     _model_flags(p)
     p.set_defaults(func=_cmd_localize)
