@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -62,11 +61,11 @@ def main() -> None:
         t = time.perf_counter()
         proc = subprocess.run([*cmd, *args.extra], capture_output=True, text=True)
         wall = time.perf_counter() - t
-        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
         if proc.returncode != 0:
             print(f"{tag}: plloc localize failed ({proc.returncode})\n{proc.stderr[-3000:]}")
             continue
         stages = json.loads((out / "timings.json").read_text())
+        peak = max(s["peak_rss_mb"] or 0 for s in stages)  # the plloc process's own peak
         results[(n_train, n_test)] = stages
         lines = proc.stdout.splitlines()
         first = next((k for k, ln in enumerate(lines) if ln.startswith("points")), 1)

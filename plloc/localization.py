@@ -313,7 +313,8 @@ def localize_variants(
     from one extraction and one matching of each query: label -> query -> result.
     ``timings`` (optional) accumulates the seconds spent in ``extract``, ``match`` and
     ``pose``; ``on_result(name, {label: result})`` is called after each query (e.g. to
-    journal it). Queries are extracted one at a time (memory stays flat with their number)."""
+    journal it). Queries are extracted one at a time (memory stays flat with their number);
+    one whose image cannot be read or extracted (ValueError) fails with the reason."""
     from .image import read_image
 
     conf = config or LocalizationConfig()

@@ -19,7 +19,9 @@ column j) is the ray through (j + 0.5, i + 0.5).
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -361,9 +363,19 @@ def write_7scenes(
     """A 7-Scenes-style scene folder (see module docstring). Returns ``root``.
 
     workers: render frames in this many processes. resume: keep the frames a previous
-    call with the same arguments completed (their pose file exists) and render the rest.
+    call with the same arguments (``synthetic.json``) completed (their pose file exists) and
+    render the rest; a folder made with other arguments is rendered anew.
     """
     root = Path(root)
+    args = {"seed": seed, "n_train": n_train, "n_test": n_test, "width": width, "height": height,
+            "K": np.asarray(K, np.float64).tolist(), "version": 1}  # fmt: skip
+    manifest = root / "synthetic.json"
+    if resume and not (manifest.is_file() and json.loads(manifest.read_text()) == args):
+        resume = False  # frames of other arguments (poses depend on n): render the scene anew
+        for seq in ("seq-01", "seq-02"):
+            shutil.rmtree(root / seq, ignore_errors=True)
+    root.mkdir(parents=True, exist_ok=True)
+    manifest.write_text(json.dumps(args))
     seqs = {
         "seq-01": camera_path(n_train, seed),
         "seq-02": camera_path(n_test, seed + 1, radius=1.0, phase=0.07),

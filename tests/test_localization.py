@@ -248,6 +248,9 @@ def test_query_journal_reuses_only_entries_of_the_same_inputs(tmp_path):
     with open(path, "a") as f:
         f.write('{"key": "cut by a kill", "resu')  # a half-written last line
     j2 = QueryJournal(path, ctx)
+    assert path.read_text().endswith("}\n")  # the torn line is cut, not appended to
+    j2.add("k2", {"points": PoseResult("failed", "no retrieved image is in the map")})
+    assert set(QueryJournal(path, ctx).entries) == {k, "k2"}
     got = j2.get(k, {"points": False, "points+lines": True})
     assert got["points"].ok and np.array_equal(got["points"].R, R) and got["points"].t[2] == 1 / 3
     assert got["points"].num_point_inliers == 120 and got["points+lines"].reason == "too few inliers"
@@ -258,6 +261,10 @@ def test_query_journal_reuses_only_entries_of_the_same_inputs(tmp_path):
     assert j2.key("q.png", img, cam, ["db1.png"]) != k
     img.write_bytes(b"image two")
     assert j2.key("q.png", img, cam, None) != k
+    from plloc.datasets.localize_7scenes import pose_code_identity
+
+    code = pose_code_identity()  # journaled results of other matching / pose code are not reused
+    assert "plloc.pose" in code["sources"] and len(code["sources"]["plloc.localization"]) == 64
     j2.keep_only([k])
     assert len(path.read_text().splitlines()) == 1
     assert QueryJournal(path, ctx, overwrite=True).entries == {} and not path.exists()

@@ -59,6 +59,11 @@ def test_write_7scenes_layout(tmp_path):
     write_7scenes(root, n_train=2, n_test=1, width=160, height=120,
                   K=DEFAULT_K * np.array([[0.25], [0.25], [1]]), workers=2, resume=True)  # fmt: skip
     assert {p: p.read_bytes() for p in files} == before and kept.stat().st_mtime_ns == stamp
+    # other arguments (the camera path depends on the frame count): rendered anew, no stale frame
+    write_7scenes(root, n_train=1, n_test=1, width=160, height=120,
+                  K=DEFAULT_K * np.array([[0.25], [0.25], [1]]), resume=True)  # fmt: skip
+    assert sorted(p.name for p in (root / "seq-01").iterdir()) == [
+        "frame-000000.color.png", "frame-000000.depth.png", "frame-000000.pose.txt"]  # fmt: skip
 
 
 def synthetic_lines(rng, n=40):

@@ -28,6 +28,30 @@ from .sevenscenes import published_split, read_camera, read_split, reference_mod
 logger = logging.getLogger(__name__)
 
 
+def pose_code_identity() -> dict:
+    """What turns a query's features into a pose besides the inputs: plloc's version, the
+    sha256 of the modules on that path (matching, retrieval, localization, pose) and the
+    versions of PoseLib and pycolmap, so journaled results of other code are not reused."""
+    import importlib.metadata as md
+
+    from .. import geometry, localization, match, matching, pose, retrieval
+
+    def version(dist: str) -> str | None:
+        try:
+            return md.version(dist)
+        except md.PackageNotFoundError:
+            return None
+
+    mods = (geometry, localization, match, matching, pose, retrieval)
+    return {
+        "journal": 1,
+        "plloc": version("plloc"),
+        "sources": {m.__name__: file_sha256(m.__file__) for m in mods},
+        "poselib": version("poselib"),
+        "pycolmap": version("pycolmap"),
+    }
+
+
 class QueryJournal:
     """Per-query results of a run, appended as they come (``queries.jsonl``), so a killed run
     resumes where it stopped. An entry is reused only under the key of the current inputs:
@@ -42,7 +66,13 @@ class QueryJournal:
         if overwrite:
             self.path.unlink(missing_ok=True)
         elif self.path.is_file():
-            for line in self.path.read_text().splitlines():
+            text = self.path.read_text()
+            if text and not text.endswith("\n"):  # cut by a kill: drop the torn last line
+                text = text[: text.rfind("\n") + 1]
+                tmp = self.path.with_name(self.path.name + ".tmp")
+                tmp.write_text(text)
+                os.replace(tmp, self.path)
+            for line in text.splitlines():
                 try:  # a line cut by a kill is skipped
                     rec = json.loads(line)
                     self.entries[rec["key"]] = rec["results"]
@@ -184,7 +214,12 @@ def run(
     variants = {"points": False, **({"points+lines": True} if lines else {})}
     journal = QueryJournal(
         output / "queries.jsonl",
-        {"map": file_sha256(map_dir / "map.json"), "model": model.describe(), "config": asdict(conf)},
+        {
+            "map": file_sha256(map_dir / "map.json"),
+            "model": model.describe(),
+            "config": asdict(conf),
+            "code": pose_code_identity(),
+        },  # fmt: skip
         overwrite=overwrite,
     )
     keys = {n: journal.key(n, queries[n], cams[n], retrieval.get(n) if retrieval else None) for n in queries}
@@ -198,7 +233,10 @@ def run(
             if done is not None:
                 res[label][n] = done[label]
     if len(todo) < len(queries):
-        logger.info("%d of %d queries resumed from %s", len(queries) - len(todo), len(queries), journal.path)
+        logger.warning(
+            "%d of %d queries resumed from %s (same map, model, options, code and images; "
+            "--overwrite localizes them again)", len(queries) - len(todo), len(queries), journal.path,
+        )  # fmt: skip
     clock: dict[str, float] = {}
     new = localize_variants(
         model, lmap, todo, cams, variants, retrieval, conf, timings=clock,
