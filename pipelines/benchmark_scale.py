@@ -1,6 +1,7 @@
 """How plloc's unknown-pose pipeline grows with the number of images.
 
     python pipelines/benchmark_scale.py [--sizes 25 50 100 200] [--out /tmp/plloc_scale] [--fountain]
+        [--skip-sfm]
 
 For each size, a synthetic collection of that many 640 x 480 views of plloc's generated
 room (``plloc.synthetic``; one camera path, so neighbouring views overlap) goes through the
@@ -45,7 +46,7 @@ def write_collection(root: Path, n: int) -> Path:
     return img_dir
 
 
-def run_one(images: Path, out: Path, num_matched: int) -> dict:
+def run_one(images: Path, out: Path, num_matched: int, sfm: bool = True) -> dict:
     """The stages of ``plloc reconstruct`` with their times and peak memory."""
     import plloc
     from plloc import extract, match
@@ -69,13 +70,16 @@ def run_one(images: Path, out: Path, num_matched: int) -> dict:
     t = time.perf_counter()
     match.run(feats, pairs, out / "matches.h5")
     row["match_s"], row["rss_match_mb"] = time.perf_counter() - t, rss_mb()
+    row["images"] = len(names)
+    if not sfm:
+        row.update(sfm_lines_s=float("nan"), rss_sfm_mb=rss_mb(), registered=-1, line_tracks=-1)
+        return row
     t = time.perf_counter()
     res = reconstruct(images, out, model=model, camera_model="PINHOLE", camera_params=[525, 525, 320, 240],
                       camera_mode="single", num_matched=num_matched)  # fmt: skip
     row["sfm_lines_s"], row["rss_sfm_mb"] = time.perf_counter() - t, rss_mb()
     row["registered"] = res.reconstruction.num_reg_images()
     row["line_tracks"] = len(res.line_tracks)
-    row["images"] = len(names)
     return row
 
 
@@ -86,10 +90,12 @@ def main() -> None:
     ap.add_argument("--num-matched", type=int, default=20)
     ap.add_argument("--fountain", action="store_true")
     ap.add_argument("--workers", type=int, default=0, help="also time extract + match with N Ray workers")
+    ap.add_argument("--skip-sfm", action="store_true", help="extraction, pairs and matching only")
     ap.add_argument("--child", nargs=2, default=None, help=argparse.SUPPRESS)  # images out
     args = ap.parse_args()
     if args.child:  # one size, in its own process (clean peak-memory figures)
-        print(json.dumps(run_one(Path(args.child[0]), Path(args.child[1]), args.num_matched)))
+        row = run_one(Path(args.child[0]), Path(args.child[1]), args.num_matched, not args.skip_sfm)
+        print(json.dumps(row))
         return
     jobs = []
     for n in args.sizes:
@@ -113,6 +119,7 @@ def main() -> None:
             str(out),
             "--num-matched",
             str(args.num_matched),
+            *(["--skip-sfm"] if args.skip_sfm else []),
         ]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
