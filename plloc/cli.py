@@ -339,7 +339,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             retrieval=retrieval,
         )
         print(format_table(table))
-        print(format_stages(stage_log()))
+        print(format_stages(stage_log(clear=True)))
         print(f"Poses written to {output} (stage times: timings.json)")
         return 0
     if not (args.map and args.queries and args.intrinsics):

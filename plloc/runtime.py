@@ -109,6 +109,7 @@ def set_threads(n: int | None) -> None:
 
 
 _STAGES: list[dict] = []
+_STAGE_FILE: list[Path] = []  # where the log is rewritten after each stage (a killed run keeps it)
 
 
 def peak_rss_mb() -> float | None:
@@ -127,6 +128,8 @@ def record_stage(name: str, seconds: float, count: int | None = None) -> None:
     _STAGES.append(
         {"stage": name, "seconds": round(seconds, 3), "count": count, "peak_rss_mb": peak_rss_mb()}
     )
+    if _STAGE_FILE:
+        write_stage_log(_STAGE_FILE[0], _STAGES)
 
 
 @contextmanager
@@ -139,11 +142,16 @@ def stage(name: str, count: int | None = None):
         record_stage(name, time.perf_counter() - t, count)
 
 
-def stage_log(clear: bool = False) -> list[dict]:
-    """The stages recorded so far in this process (oldest first)."""
+def stage_log(clear: bool = False, file: str | Path | None = None) -> list[dict]:
+    """The stages recorded so far in this process (oldest first). ``clear``: start a new
+    log (and stop writing the old one's file); ``file``: from now on, rewrite the log to
+    this JSON file after each stage (a killed run keeps the stages it finished)."""
     out = [dict(s) for s in _STAGES]
     if clear:
         _STAGES.clear()
+        _STAGE_FILE.clear()
+    if file is not None:
+        _STAGE_FILE[:] = [Path(file)]
     return out
 
 

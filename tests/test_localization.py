@@ -268,3 +268,24 @@ def test_query_journal_reuses_only_entries_of_the_same_inputs(tmp_path):
     j2.keep_only([k])
     assert len(path.read_text().splitlines()) == 1
     assert QueryJournal(path, ctx, overwrite=True).entries == {} and not path.exists()
+
+
+def test_stage_log_is_written_after_each_stage(tmp_path):
+    import json
+
+    from plloc.runtime import format_stages, stage, stage_log
+
+    f = tmp_path / "timings.json"
+    stage_log(clear=True, file=f)
+    with stage("first", 3):
+        pass
+    assert [s["stage"] for s in json.loads(f.read_text())] == ["first"]  # before the run ends
+    with pytest.raises(RuntimeError), stage("second"):
+        raise RuntimeError("a stage that fails is still logged")
+    got = stage_log(clear=True)
+    assert [s["stage"] for s in got] == ["first", "second"] and got[0]["count"] == 3
+    assert "first" in format_stages(got) and stage_log() == []
+    with stage("after"):
+        pass
+    assert len(json.loads(f.read_text())) == 2  # cleared: the old file is no longer written
+    stage_log(clear=True)

@@ -22,7 +22,7 @@ from ..mapping.colmap import pose_matrix, subset_model
 from ..mapping.depth import read_depth_png
 from ..mapping.triangulation import triangulate_scene
 from ..pose import PoseResult, camera_dict
-from ..runtime import record_stage, stage, stage_log, write_stage_log
+from ..runtime import record_stage, stage, stage_log
 from .sevenscenes import published_split, read_camera, read_split, reference_model, scene_dir
 
 logger = logging.getLogger(__name__)
@@ -193,7 +193,8 @@ def run(
     d = scene_dir(root, scene)
     output = Path(output)
     conf = config or LocalizationConfig()
-    stage_log(clear=True)
+    output.mkdir(parents=True, exist_ok=True)
+    stage_log(clear=True, file=output / "timings.json")  # rewritten after each stage
     map_dir = build_map(root, scene, output, model, every, depth_dir, overwrite, reference)
     with stage("map load + VLAD"):
         lmap = LocalizationMap.load(map_dir)
@@ -251,5 +252,4 @@ def run(
     for label in variants:
         write_results(output / f"poses_{label.replace('+', '_')}.txt", res[label])
         table[label] = evaluate(res[label], test)
-    write_stage_log(output / "timings.json", stage_log())
     return table
