@@ -44,6 +44,7 @@ def main() -> None:
     ap.add_argument("extra", nargs="*", help="further options for plloc localize (after --)")
     args = ap.parse_args()
 
+    from plloc.runtime import format_stages
     from plloc.synthetic import write_7scenes
 
     results = {}
@@ -73,12 +74,7 @@ def main() -> None:
         print(f"\n## {n_train} training + {n_test} test frames (640 x 480), rendered in {render_s:.0f} s")
         print(" ".join(cmd))
         print("\n".join(table))
-        print(f"{'stage':<28}{'seconds':>9}{'items':>8}{'s/item':>9}{'peak RSS MB':>13}")
-        for s in stages:
-            n = s.get("count")
-            per = f"{s['seconds'] / n:.3f}" if n else "-"
-            print(f"{s['stage']:<28}{s['seconds']:>9.1f}{n if n is not None else '-':>8}{per:>9}"
-                  f"{s['peak_rss_mb'] or 0:>13.0f}")  # fmt: skip
+        print(format_stages(stages))
         print(f"{'total (process)':<28}{wall:>9.1f}{'':>8}{'':>9}{peak:>13.0f}", flush=True)
     if len(results) >= 2:
         small, large = min(results), max(results)

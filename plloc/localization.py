@@ -292,9 +292,8 @@ def localize(
     features already extracted (name -> Features), reused instead of extracting again.
     """
     conf = config or LocalizationConfig.from_dict(options)
-    return localize_variants(model, lmap, queries, cameras, {"": conf.use_lines}, retrieval, conf, features)[
-        ""
-    ]
+    res = localize_variants(model, lmap, queries, cameras, {"": conf.use_lines}, retrieval, conf, features)
+    return res[""]
 
 
 def localize_variants(
@@ -339,22 +338,23 @@ def localize_variants(
                 check_camera(cameras[name], tuple(feats.image_size), where=f"query {name}")
         except (FileNotFoundError, ValueError) as e:
             logger.warning("Query %s failed: %s", name, e)
-            for res in out.values():
-                res[name] = PoseResult("failed", str(e).replace("\n", " "))
-            if on_result is not None:
-                on_result(name, {label: out[label][name] for label in variants})
-            continue
-        clock["extract"] += time.perf_counter() - t
-        t = time.perf_counter()
-        corr = _query_correspondences(lmap, feats, conf, retrieval.get(name) if retrieval else None)
-        clock["match"] += time.perf_counter() - t
-        t = time.perf_counter()
-        for label, use_lines in variants.items():
-            failed = isinstance(corr, PoseResult)
-            out[label][name] = corr if failed else _pose(corr, cameras[name], conf, use_lines)
-        clock["pose"] += time.perf_counter() - t
+            results = dict.fromkeys(variants, PoseResult("failed", str(e).replace("\n", " ")))
+        else:
+            clock["extract"] += time.perf_counter() - t
+            t = time.perf_counter()
+            corr = _query_correspondences(lmap, feats, conf, retrieval.get(name) if retrieval else None)
+            clock["match"] += time.perf_counter() - t
+            t = time.perf_counter()
+            if isinstance(corr, PoseResult):  # failed before any pose
+                results = dict.fromkeys(variants, corr)
+            else:
+                cam = cameras[name]
+                results = {label: _pose(corr, cam, conf, lines) for label, lines in variants.items()}
+            clock["pose"] += time.perf_counter() - t
+        for label, r in results.items():
+            out[label][name] = r
         if on_result is not None:
-            on_result(name, {label: out[label][name] for label in variants})
+            on_result(name, results)
     return out
 
 

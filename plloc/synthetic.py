@@ -331,11 +331,11 @@ def _init_worker(seed: int) -> None:
     _WORKER_SCENE[seed] = make_scene(seed)  # built in each process, not pickled per frame
 
 
-def _write_frame(job) -> None:
+def _write_frame(job, scene: Scene | None = None) -> None:
     """Render and write one 7-Scenes frame (colour, depth, then the pose file, which marks
-    the frame complete)."""
+    the frame complete). ``scene``: default, the worker process's (``_init_worker``)."""
     seed, K, R, t, width, height, prefix = job
-    scene = _WORKER_SCENE.get(seed) or _WORKER_SCENE.setdefault(seed, make_scene(seed))
+    scene = scene if scene is not None else _WORKER_SCENE[seed]
     img, depth = render(scene, K, R, t, width, height)
     _write_png(prefix.with_name(prefix.name + ".color.png"), img)
     _write_png(
@@ -399,9 +399,10 @@ def write_7scenes(
                 pool.map(_write_frame, jobs, chunksize=8), total=len(jobs), desc="render", unit="frame"
             ):
                 pass
-    else:
+    elif jobs:
+        scene = make_scene(seed)
         for job in jobs:
-            _write_frame(job)
+            _write_frame(job, scene)
     (root / "TrainSplit.txt").write_text("sequence1\n")
     (root / "TestSplit.txt").write_text("sequence2\n")
     (root / "intrinsics.txt").write_text(

@@ -230,9 +230,9 @@ def run(
         done = journal.get(keys[n], variants)
         if done is None:
             todo[n] = q
+            continue
         for label in variants:
-            if done is not None:
-                res[label][n] = done[label]
+            res[label][n] = done[label]
     if len(todo) < len(queries):
         logger.warning(
             "%d of %d queries resumed from %s (same map, model, options, code and images; "

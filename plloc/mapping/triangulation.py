@@ -294,16 +294,16 @@ def triangulate_scene(
     lines_identity = None
     for stale in ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png"):
         (output / stale).unlink(missing_ok=True)
+    tracks, views, vnames = [], [], []
     if conf.lines:
         lift = lift_config or LiftConfig()
         with stage("line lifting", len(names)):
             tracks, views, vnames = lift_scene_lines(tri, feats, pair_matches, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
         lines_identity = {"stage": "lines", "model": model_digest(tri), "lift": asdict(lift)}
-        with stage("export", len(names)):
-            result.outputs = export_map(tri, tracks, views, vnames, output, lines_identity, images)
-    else:
-        with stage("export", len(names)):
-            result.outputs = export_map(tri, [], [], [], output, None)
+    with stage("export", len(names)):
+        result.outputs = export_map(
+            tri, tracks, views, vnames, output, lines_identity, images if conf.lines else None
+        )
     result.outputs["map"] = write_map_identity(output, tri, feats, lines_identity)
     return result
