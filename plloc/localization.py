@@ -153,8 +153,7 @@ class LocalizationMap:
             ln = np.array(sorted(self._lines_by_image().get(name, ())), np.int64)
             sub = Features(
                 f.keypoints[kp], f.keypoint_scores[kp], f.descriptors[kp],
-                f.lines[ln].reshape(-1, 2, 2), f.line_scores[ln],
-                f.line_descriptors[ln].reshape(len(ln), 2, -1),
+                f.lines[ln], f.line_scores[ln], f.line_descriptors[ln],  # L x 2 x 2, L x 2 x D
                 f.image_size,
             )  # fmt: skip
             cache[name] = (sub, kp, ln)

@@ -289,3 +289,29 @@ def test_stage_log_is_written_after_each_stage(tmp_path):
         pass
     assert len(json.loads(f.read_text())) == 2  # cleared: the old file is no longer written
     stage_log(clear=True)
+
+
+def test_mapped_features_of_an_image_without_3d_lines():
+    """A database image none of whose lines has a 3D line (few frames, short edges) still
+    gives its mapped features; reshaping its empty line descriptors with -1 raised
+    "cannot reshape array of size 0" and stopped the whole localization."""
+    from plloc.localization import LocalizationMap
+    from plloc.types import Features
+
+    rng = np.random.default_rng(0)
+    f = Features(
+        rng.uniform(0, 100, (5, 2)).astype(np.float32), np.ones(5, np.float32),
+        rng.normal(size=(5, 8)).astype(np.float32), rng.uniform(0, 100, (3, 2, 2)).astype(np.float32),
+        np.ones(3, np.float32), rng.normal(size=(3, 2, 8)).astype(np.float32), (100, 100),
+    )  # fmt: skip
+    seg = np.zeros((2, 3))
+    lmap = LocalizationMap(
+        ["a.png", "b.png"], {"a.png": f, "b.png": f},
+        {"a.png": np.array([0, -1, 1, -1, -1]), "b.png": np.full(5, -1)},
+        {0: np.zeros(3), 1: np.ones(3)}, {("a.png", 2): seg, ("a.png", 0): seg}, None, np.zeros((2, 1)),
+    )  # fmt: skip
+    sub, kp, ln = lmap.mapped("b.png")
+    assert len(kp) == 0 and sub.lines.shape == (0, 2, 2) and sub.line_descriptors.shape == (0, 2, 8)
+    sub, kp, ln = lmap.mapped("a.png")
+    assert kp.tolist() == [0, 2] and ln.tolist() == [0, 2]
+    np.testing.assert_array_equal(sub.line_descriptors, f.line_descriptors[[0, 2]])
