@@ -9,7 +9,8 @@ stages of ``plloc reconstruct`` in a fresh process: extraction, retrieval pairs 
 ``--num-matched`` per image; the default once exhaustive pairing costs more per image), matching, and COLMAP's
 incremental SfM + 3D lines. Printed per size: seconds per stage, seconds per image of
 extraction + matching (which must stay flat: fixed pairs per image), and the process's peak
-memory after each stage. ``--fountain`` adds fountain-P11 (11 images, 1536 x 1024).
+memory after extraction, after matching and at the end. ``--fountain`` adds fountain-P11
+(11 images, 1536 x 1024).
 """
 
 from __future__ import annotations
@@ -107,7 +108,7 @@ def main() -> None:
             ("fountain-P11", SHARED / "multiview" / "fountain-P11" / "images", args.out / "run_fountain")
         )
     print(f"{'collection':<16}{'images':>7}{'pairs':>7}{'extract s':>10}{'match s':>9}{'(e+m)/img s':>12}"
-          f"{'SfM+lines s':>12}{'registered':>11}{'peak MB':>9}")  # fmt: skip
+          f"{'SfM+lines s':>12}{'registered':>11}{'peak MB e / m / all':>21}")  # fmt: skip
     for label, images, out in jobs:
         shutil.rmtree(out, ignore_errors=True)
         out.mkdir(parents=True)
@@ -127,9 +128,10 @@ def main() -> None:
             continue
         r = json.loads(proc.stdout.strip().splitlines()[-1])
         per = (r["extract_s"] + r["match_s"]) / r["images"]
+        peaks = " / ".join(f"{r[k]:.0f}" for k in ("rss_extract_mb", "rss_match_mb", "rss_sfm_mb"))
         print(
             f"{label:<16}{r['images']:>7}{r['pairs']:>7}{r['extract_s']:>10.1f}{r['match_s']:>9.1f}{per:>12.3f}"
-            f"{r['sfm_lines_s']:>12.1f}{r['registered']:>11}{r['rss_sfm_mb']:>9.0f}",
+            f"{r['sfm_lines_s']:>12.1f}{r['registered']:>11}{peaks:>21}",
             flush=True,
         )
     if args.workers:

@@ -18,6 +18,7 @@ from tqdm import tqdm
 from .extractor import Extractor
 from .image import IMAGE_EXTENSIONS, read_image
 from .io import feature_entries, file_sha256, stage_file, write_features
+from .runtime import HeapTrimmer
 
 logger = logging.getLogger(__name__)
 
@@ -102,7 +103,9 @@ def run(
             done = feature_entries(h5)
             failed = [n for n in todo if n not in done]  # unreadable: the workers skipped them
             todo = []
+        trim = HeapTrimmer(16)
         for name in tqdm(todo, desc="extract", unit="img", disable=not todo):
+            trim.step()
             try:
                 image = read_image(image_dir / name)
             except (FileNotFoundError, ValueError) as e:

@@ -82,6 +82,24 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def code_identity(modules, distributions=("plloc",)) -> dict:
+    """What computed a cached result besides its inputs: the sha256 of the source files of
+    ``modules`` and the installed versions of ``distributions`` (None when absent), so a
+    result of other code is not reused."""
+    import importlib.metadata as md
+
+    def version(dist: str) -> str | None:
+        try:
+            return md.version(dist)
+        except md.PackageNotFoundError:
+            return None
+
+    return {
+        "sources": {m.__name__: file_sha256(m.__file__) for m in modules},
+        "versions": {d: version(d) for d in distributions},
+    }
+
+
 class StageMismatch(ValueError):
     """A stored stage file was produced from other inputs or options than the current ones."""
 

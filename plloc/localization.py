@@ -28,6 +28,7 @@ from .io import FeatureFile, digest
 from .match import MatchConfig, match_pair
 from .pose import PoseResult, check_camera, estimate_pose
 from .retrieval import VLAD
+from .runtime import HeapTrimmer
 from .types import Features
 
 logger = logging.getLogger(__name__)
@@ -323,7 +324,9 @@ def localize_variants(
     clock = timings if timings is not None else {}
     for key in ("extract", "match", "pose"):
         clock.setdefault(key, 0.0)
+    trim = HeapTrimmer(8)
     for name in tqdm(sorted(queries), desc="localize", unit="query"):
+        trim.step()
         feats = (features or {}).get(name)
         t = time.perf_counter()
         try:

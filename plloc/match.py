@@ -28,6 +28,7 @@ from .matching import (
     match_points,
     two_view_geometry,
 )
+from .runtime import HeapTrimmer
 from .types import Features, Matches
 
 logger = logging.getLogger(__name__)
@@ -187,7 +188,9 @@ def run(
                 pool.match(Path(features), [key for key, _, _ in todo], output, conf.to_dict())
                 merge_shards(out, output, identity)
                 todo = []
+            trim = HeapTrimmer(64)
             for (a, b), ident, F in tqdm(todo, desc="match", unit="pair", disable=not todo):
+                trim.step()
                 write_matches(out, a, b, match_pair(ff.read(a), ff.read(b), conf, F), ident)
                 out.flush()
     return output

@@ -108,6 +108,43 @@ def set_threads(n: int | None) -> None:
     cv2.setNumThreads(n)
 
 
+class HeapTrimmer:
+    """Hands the allocator's free memory back to the OS every ``every`` calls of ``step``
+    (glibc's ``malloc_trim``; nothing elsewhere). A loop that runs the network (large
+    buffers allocated and freed for every image) and writes or reads h5 files (small
+    allocations that stay) fragments glibc's heap, and the freed space between the small
+    blocks is never returned: the resident size of ``plloc extract`` grew about 3.5 MB per
+    640 x 480 image (4.9 GB of huge pages after the 2000 frames of the Stairs-size run) and
+    stays flat with a trim every 16 images, at no measurable cost in time (README, *Scale*)."""
+
+    _trim = None
+
+    def __init__(self, every: int):
+        self.every, self.calls = max(1, int(every)), 0
+        if HeapTrimmer._trim is None:
+            HeapTrimmer._trim = _malloc_trim()
+
+    def step(self) -> None:
+        self.calls += 1
+        if self.calls % self.every == 0 and HeapTrimmer._trim:
+            HeapTrimmer._trim(0)
+
+
+def _malloc_trim():
+    """glibc's ``malloc_trim`` through ctypes, or False (another C library or OS)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        fn = libc.malloc_trim
+        fn.argtypes, fn.restype = [ctypes.c_size_t], ctypes.c_int
+        return fn
+    except (OSError, AttributeError):
+        return False
+
+
 _STAGES: list[dict] = []
 _STAGE_FILE: list[Path] = []  # where the log is rewritten after each stage (a killed run keeps it)
 

@@ -64,6 +64,7 @@ def test_localize_synthetic_7scenes(tmp_path):
               "--num-retrieved", 5)  # fmt: skip
     stages = {s["stage"]: s for s in json.loads((out / "timings.json").read_text())}
     assert stages["query features"]["count"] == 0 and (out / "poses_points_lines.txt").read_text() == first
+    assert "COLMAP triangulation" not in stages and "line lifting" not in stages  # the map is reused too
 
     # one matching per query for both pose solvers gives the poses of two separate runs
     from plloc import load_model

@@ -139,7 +139,7 @@ def test_eth3d_helpers(tmp_path):
     assert 0 < ac["completeness@5cm"] <= 100
 
 
-def test_triangulation_on_synthetic_eth3d(tmp_path):
+def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     """Known-pose triangulation + line lifting end to end with the embedded model."""
     import plloc
     from plloc.mapping.triangulation import triangulate_scene
@@ -164,8 +164,25 @@ def test_triangulation_on_synthetic_eth3d(tmp_path):
     assert lm["precision@5mm"] >= 0.9
     for key in ("lines_obj", "lines_ply", "points_ply", "top_view", "lines_h5", "lines_in_view", "map"):
         assert res.outputs[key].is_file()
-    # a rerun resumes from the cached features and matches
+    # an unchanged rerun reuses the model, lines and exports (identified by content)
+    import plloc.mapping.triangulation as tm
+
+    calls = []
+    real = tm.triangulate
+    monkeypatch.setattr(tm, "triangulate", lambda *a, **k: calls.append(1) or real(*a, **k))
+    map_json = (tmp_path / "out" / "map.json").read_bytes()
+    again = triangulate_scene(images, ref, tmp_path / "out", model=model)
+    assert calls == [] and again.summary() == s and (tmp_path / "out" / "map.json").read_bytes() == map_json
+    assert again.outputs == res.outputs
+    with open(tmp_path / "out" / "lines.obj", "a") as f:  # an output changed since: rebuilt
+        f.write("v 0 0 0\n")
+    rebuilt = triangulate_scene(images, ref, tmp_path / "out", model=model)
+    assert calls == [1] and rebuilt.summary() == s
+    triangulate_scene(images, ref, tmp_path / "out", model=model, lift_config=LiftConfig(min_views=3))
+    assert calls == [1, 1]  # other lifting options: rebuilt
+    # a rerun with other options resumes from the cached features and matches
     res2 = triangulate_scene(images, ref, tmp_path / "out", model=model, lines=False)
+    assert calls == [1, 1, 1]
     assert res2.reconstruction.num_points3D() > 500
     with pytest.raises(FileNotFoundError, match="not in"):
         triangulate_scene(tmp_path, ref, tmp_path / "bad", model=model)
@@ -308,16 +325,26 @@ def test_depth_corrected_map_points(tmp_path):
     write_7scenes(root / "synth", n_train=8, n_test=1)
     model = plloc.load_model(max_keypoints=1024, device="cpu")
     errs = {}
-    for label, depth in (("triangulated", None), ("depth", root / "synth")):
-        m = build_map(root, "synth", tmp_path / label, model, depth_dir=depth)
+    for label, depth in (("triangulated", None), ("depth", root / "synth")):  # one folder: the map is
+        m = build_map(root, "synth", tmp_path / "out", model, depth_dir=depth)  # rebuilt, features kept
         rec = pycolmap.Reconstruction(str(m / "model"))
         errs[label] = surface_distance(make_scene(0), np.array([p.xyz for p in rec.points3D.values()]))
         assert rec.num_points3D() > 200
     # depth PNGs hold millimetres: corrected points sit within ~1 mm of the surfaces
     assert np.median(errs["depth"]) < 0.002 < np.median(errs["triangulated"])
     assert (errs["depth"] < 0.01).mean() > 0.99
-    d = read_depth_png(root / "synth" / "seq-01" / "frame-000000.depth.png")
+    png = root / "synth" / "seq-01" / "frame-000000.depth.png"
+    d = read_depth_png(png)
     assert d.dtype == np.float32 and d.shape == (480, 640) and d.max() < 20
+    # the map is reused while the depth maps are unchanged, and rebuilt when one changes
+    record = (m / "map.json").read_bytes()
+    build_map(root, "synth", tmp_path / "out", model, depth_dir=root / "synth")
+    assert (m / "map.json").read_bytes() == record
+    raw = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    raw[raw > 0] += 1
+    cv2.imwrite(str(png), raw)
+    build_map(root, "synth", tmp_path / "out", model, depth_dir=root / "synth")
+    assert (m / "map.json").read_bytes() != record
     with pytest.raises(FileNotFoundError, match="Depth folder"):
         build_map(root, "synth", tmp_path / "bad", model, depth_dir=tmp_path / "nope")
 

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from ..extractor import Extractor
-from ..io import digest, file_sha256
+from ..io import code_identity, digest, file_sha256
 from ..localization import LocalizationConfig, LocalizationMap, evaluate, localize_variants, write_results
-from ..mapping.colmap import pose_matrix, subset_model
+from ..mapping.colmap import pose_matrix, read_reference, subset_model
 from ..mapping.depth import read_depth_png
 from ..mapping.triangulation import triangulate_scene
 from ..pose import PoseResult, camera_dict
@@ -32,24 +32,10 @@ def pose_code_identity() -> dict:
     """What turns a query's features into a pose besides the inputs: plloc's version, the
     sha256 of the modules on that path (matching, retrieval, localization, pose) and the
     versions of PoseLib and pycolmap, so journaled results of other code are not reused."""
-    import importlib.metadata as md
-
     from .. import geometry, localization, match, matching, pose, retrieval
 
-    def version(dist: str) -> str | None:
-        try:
-            return md.version(dist)
-        except md.PackageNotFoundError:
-            return None
-
     mods = (geometry, localization, match, matching, pose, retrieval)
-    return {
-        "journal": 1,
-        "plloc": version("plloc"),
-        "sources": {m.__name__: file_sha256(m.__file__) for m in mods},
-        "poselib": version("poselib"),
-        "pycolmap": version("pycolmap"),
-    }
+    return {"journal": 1, **code_identity(mods, ("plloc", "poselib", "pycolmap"))}
 
 
 class QueryJournal:
@@ -154,16 +140,25 @@ def build_map(
         train = {n: p for k, (n, p) in enumerate(sorted(train.items())) if k % every == 0}
         with stage("reference model", len(train)):
             reference_model(train, read_camera(d), ref)
-    depth = None
+    depth = depth_identity = None
     if depth_dir is not None:
         depth_dir = Path(depth_dir)
         if not depth_dir.is_dir():
             raise FileNotFoundError(f"Depth folder {depth_dir} does not exist.")
 
-        def depth(name: str):
-            return read_depth_png(depth_dir / name.replace(".color.png", ".depth.png"))
+        def depth_path(name: str) -> Path:
+            return depth_dir / name.replace(".color.png", ".depth.png")
 
-    triangulate_scene(d, ref, output / "map", model=model, depth=depth, overwrite=overwrite)
+        def depth(name: str):
+            return read_depth_png(depth_path(name))
+
+        names = sorted(im.name for im in read_reference(ref).images.values())
+        depth_identity = digest(
+            {n: file_sha256(depth_path(n)) if depth_path(n).is_file() else None for n in names}
+        )
+    triangulate_scene(
+        d, ref, output / "map", model=model, depth=depth, overwrite=overwrite, depth_identity=depth_identity
+    )
     return output / "map"
 
 

@@ -139,6 +139,8 @@ def triangulate_map_lines(
         rec_path = map_dir / "map.json"
         record = json.loads(rec_path.read_text())
         record["lines"] = digest(identity)
+        for key in ("inputs", "outputs", "exports"):  # no longer plloc's own build: a rerun rebuilds
+            record.pop(key, None)
         tmp = rec_path.with_name("map.json.tmp")
         tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
         os.replace(tmp, rec_path)

@@ -4,8 +4,13 @@
 ``plloc triangulate``. Its stage files are cached in ``output`` (features.h5, pairs.txt,
 matches.h5) and identified by content (``plloc.io``), so a rerun resumes and a rerun with
 other weights or options is refused unless ``overwrite``; the database, the model
-(``output/model``, COLMAP binary + text), the 3D lines and ``map.json`` (the identity of
-the map's parts, checked by ``LocalizationMap.load``) are rebuilt every run.
+(``output/model``, COLMAP binary + text), the 3D lines, the exports and ``map.json`` (the
+identity of the map's parts, checked by ``LocalizationMap.load``) are rebuilt only when
+their inputs changed: ``map.json`` records the digest of everything the COLMAP and lifting
+stages read (reference cameras and poses, the images, the features' digests, the content
+of every pair's matches, the options, the depth maps' identity, the mapping code and the
+versions of the libraries it runs on) and the sha256 of every file they wrote; a rerun with
+the same digest whose files are all unchanged reuses them, anything else rebuilds them.
 
 Cameras of any COLMAP model are accepted: keypoints and lines are undistorted with the
 camera model (``colmap.undistort``) for the pose-based verification and the line
@@ -18,8 +23,9 @@ import json
 import logging
 import os
 import shutil
+import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +35,7 @@ from .. import extract, match
 from ..config import check_range, config_from_dict, option
 from ..extractor import Extractor, load_model
 from ..geometry import sampson_error
-from ..io import FeatureFile, MatchFile, digest, feature_counts
+from ..io import FeatureFile, MatchFile, array_digest, code_identity, digest, feature_counts, file_sha256
 from ..pairs import pose_pairs, write_pairs
 from ..runtime import record_stage, stage
 from .colmap import (
@@ -165,8 +171,102 @@ def verify_and_write(rec, db, features: Path, pair_matches: dict, max_error: flo
     return sorted(n for n, c in counts.items() if c == 0)
 
 
-def write_map_identity(output: Path, rec, features: Path, lines_identity: dict | None) -> Path:
-    """``map.json``: which features (digests), model and lines make this map."""
+_LINE_FILES = ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png")
+
+
+def mapping_code_identity() -> dict:
+    """The code between the stage files and the map: plloc's mapping modules (sha256) and
+    the versions of plloc, pycolmap, numpy and scipy."""
+    from .. import evaluation_lines3d, geometry, image, io, viz
+    from . import _lines3d_core, colmap, depth, export, lines3d
+
+    mods = (geometry, image, io, viz, evaluation_lines3d, _lines3d_core, colmap, depth, export, lines3d)
+    dists = (
+        "plloc",
+        "pycolmap",
+        "numpy",
+        "scipy",
+        "numba",
+        "h5py",
+        "opencv-python-headless",
+        "opencv-python",
+    )
+    return code_identity((*mods, sys.modules[__name__]), dists)
+
+
+def map_inputs(
+    rec, images: Path, features: Path, pair_matches: dict, conf: TriangulationConfig, lift, depth_identity
+) -> str:
+    """Digest of everything the database, COLMAP, lifting and export stages read: the
+    reference model (cameras, poses), the images (COLMAP colours the points from them), the
+    features' identity and per-image digests, the content of every pair's matches, the
+    options, the depth maps and the code."""
+    with FeatureFile(features) as ff:
+        feats = {im.name: ff.digest(im.name) for im in rec.images.values()}
+        fid = ff.identity_digest
+    per_pair = [
+        [a, b, array_digest(*(getattr(m, f.name) for f in fields(m)))]
+        for (a, b), m in sorted(pair_matches.items())
+    ]
+    return digest(
+        {
+            "reference": model_digest(rec),
+            "images": {n: file_sha256(images / n) for n in sorted(feats)},
+            "features_identity": fid,
+            "features": feats,
+            "matches": digest(per_pair),
+            "config": asdict(conf),
+            "lift": None if lift is None else asdict(lift),
+            "depth": depth_identity,
+            "code": mapping_code_identity(),
+        }
+    )
+
+
+def _output_digests(output: Path, files: list[Path]) -> dict[str, str]:
+    return {p.relative_to(output).as_posix(): file_sha256(p) for p in sorted(files)}
+
+
+def _reusable_map(output: Path, inputs: str) -> dict | None:
+    """``map.json``'s record when it was built from ``inputs`` and every file it lists is
+    unchanged (sha256); None (with the reason at INFO) otherwise."""
+    try:
+        record = json.loads((output / "map.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("inputs") != inputs:
+        logger.info("Map in %s: built from other inputs or by older code; rebuilding it.", output)
+        return None
+    outputs, exports = record.get("outputs"), record.get("exports")
+    if not (isinstance(outputs, dict) and outputs and isinstance(exports, dict)) or any(
+        not isinstance(rel, str) or Path(rel).is_absolute() or ".." in Path(rel).parts
+        for rel in (*outputs, *exports.values())
+    ):
+        return None
+    if record.get("lines") is None and any((output / n).exists() for n in _LINE_FILES):
+        return None  # a points-only map with line files beside it (a fresh build deletes them)
+    for rel, sha in outputs.items():
+        p = output / rel
+        if not p.is_file() or file_sha256(p) != sha:
+            logger.info(
+                "Map in %s: %s is missing or changed since it was written; rebuilding the map.", output, rel
+            )
+            return None
+    return record
+
+
+def write_map_identity(
+    output: Path,
+    rec,
+    features: Path,
+    lines_identity: dict | None,
+    inputs: str | None = None,
+    outputs: dict[str, Path] | None = None,
+    unmatched: list[str] | None = None,
+) -> Path:
+    """``map.json``: which features (digests), model and lines make this map; with
+    ``inputs``, also the digest of what built it and the sha256 of the files written (the
+    model, database, lines and exports), so an unchanged rerun can reuse them."""
     with FeatureFile(features) as ff:
         feats = {im.name: ff.digest(im.name) for im in rec.images.values()}
         fid = ff.identity_digest
@@ -177,6 +277,13 @@ def write_map_identity(output: Path, rec, features: Path, lines_identity: dict |
         "model": model_digest(rec),
         "lines": None if lines_identity is None else digest(lines_identity),
     }
+    if inputs is not None:
+        files = sorted((output / "model").iterdir()) + [output / "database.db"]
+        files += [Path(p) for p in (outputs or {}).values()]
+        record["inputs"] = inputs
+        record["outputs"] = _output_digests(output, files)
+        record["exports"] = {k: Path(p).relative_to(output).as_posix() for k, p in (outputs or {}).items()}
+        record["unmatched"] = list(unmatched or [])
     tmp = output / "map.json.tmp"
     tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
     os.replace(tmp, output / "map.json")
@@ -196,6 +303,7 @@ def triangulate_scene(
     image_names: list[str] | None = None,
     features: str | Path | None = None,
     matches: str | Path | None = None,
+    depth_identity: str | None = None,
     **options,
 ) -> TriangulationResult:
     """Triangulate the points of ``images`` with the cameras and poses of ``reference``.
@@ -213,7 +321,9 @@ def triangulate_scene(
         depth: optional ``name -> H x W depth (m) or None`` of depth maps registered to
             the images: points are moved onto the measured depth before line lifting
             (``plloc.mapping.depth.correct_points_with_depth``).
-        overwrite: recompute the cached features and matches.
+        depth_identity: a digest of the depth maps' content; without it, a map built with
+            ``depth`` is never reused (its inputs cannot be identified).
+        overwrite: recompute the cached features and matches, and the map.
         image_names: map only these images of the reference model.
         features, matches: use these stage files (e.g. converted from hloc with
             ``plloc convert --from hloc``) instead of extracting and matching; with
@@ -268,6 +378,16 @@ def triangulate_scene(
     write_pairs(output / "pairs.txt", pairs)
     t = time.perf_counter()
     pair_matches = read_pair_matches(by_name, feats, matches, pairs)  # validated before any write
+    lift = (lift_config or LiftConfig()) if conf.lines else None
+    inputs = None
+    if depth is None or depth_identity is not None:
+        inputs = map_inputs(rec, images, feats, pair_matches, conf, lift, depth_identity)
+        record = None if overwrite else _reusable_map(output, inputs)
+        if record is not None:
+            logger.info(
+                "Map in %s: built from the same inputs; reusing it (--overwrite rebuilds it).", output
+            )
+            return _load_result(output, record, feats, matches, pairs)
     (output / "map.json").unlink(missing_ok=True)  # the map is inconsistent until rewritten
     db_path = output / "database.db"
     db = create_database(db_path, rec)
@@ -292,11 +412,10 @@ def triangulate_scene(
     tmp.rename(final)
     result = TriangulationResult(tri, final, feats, matches, pairs, unmatched)
     lines_identity = None
-    for stale in ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png"):
+    for stale in _LINE_FILES:
         (output / stale).unlink(missing_ok=True)
     tracks, views, vnames = [], [], []
-    if conf.lines:
-        lift = lift_config or LiftConfig()
+    if lift is not None:
         with stage("line lifting", len(names)):
             tracks, views, vnames = lift_scene_lines(tri, feats, pair_matches, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
@@ -305,5 +424,34 @@ def triangulate_scene(
         result.outputs = export_map(
             tri, tracks, views, vnames, output, lines_identity, images if conf.lines else None
         )
-    result.outputs["map"] = write_map_identity(output, tri, feats, lines_identity)
+    result.outputs["map"] = write_map_identity(
+        output, tri, feats, lines_identity, inputs, result.outputs, unmatched
+    )
+    return result
+
+
+def _load_result(output: Path, record: dict, feats: Path, matches: Path, pairs) -> TriangulationResult:
+    """The result of an earlier run whose inputs and files are unchanged (``_reusable_map``)."""
+    import pycolmap
+
+    from .export import read_tracks
+
+    tri = pycolmap.Reconstruction(str(output / "model"))
+    result = TriangulationResult(
+        tri, output / "model", feats, matches, pairs, list(record.get("unmatched", []))
+    )
+    if result.unmatched:
+        logger.warning(
+            "%d image(s) have no verified matches: %s", len(result.unmatched), result.unmatched[:5]
+        )
+    if record.get("lines") is not None:
+        tracks, tnames, _ = read_tracks(output / "lines.h5")
+        with FeatureFile(feats) as ff:
+            lines = {n: ff.read(n).lines for n in tnames}
+        views, names = views_from_reconstruction(tri, lines)
+        if names != tnames:  # the files were checked by content, so only a plloc bug gets here
+            raise ValueError(f"{output}/lines.h5 does not index the model's images; rerun with --overwrite.")
+        result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
+    result.outputs = {k: output / rel for k, rel in record.get("exports", {}).items()}
+    result.outputs["map"] = output / "map.json"
     return result
