@@ -68,15 +68,18 @@ def pose_pairs(
     t = np.stack([p[:3, 3] for p in P])
     centres = -np.einsum("nji,nj->ni", R, t)  # C = -R^T t
     views = R[:, 2, :]  # optical axis (camera z) in world coordinates
-    dist = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
-    cos = np.clip(views @ views.T, -1, 1)
-    ok = (np.degrees(np.arccos(cos)) <= max_angle) & (dist >= min_baseline)
-    np.fill_diagonal(ok, False)
     pairs = set()
-    for i in range(len(names)):
-        cand = np.flatnonzero(ok[i])
-        for j in cand[np.argsort(dist[i, cand])][:num_neighbors]:
-            pairs.add(tuple(sorted((names[i], names[j]))))
+    step = 1024  # rows at a time: memory linear in the number of images (N x N was 3 x 3.2 GB at 20k)
+    for lo in range(0, len(names), step):
+        rows = np.arange(lo, min(lo + step, len(names)))
+        dist = np.linalg.norm(centres[rows, None] - centres[None], axis=-1)
+        cos = np.clip(views[rows] @ views.T, -1, 1)
+        ok = (np.degrees(np.arccos(cos)) <= max_angle) & (dist >= min_baseline)
+        ok[np.arange(len(rows)), rows] = False
+        for r, i in enumerate(rows):
+            cand = np.flatnonzero(ok[r])
+            for j in cand[np.argsort(dist[r, cand])][:num_neighbors]:
+                pairs.add(tuple(sorted((names[i], names[j]))))
     return sorted(pairs)
 
 
@@ -106,7 +109,10 @@ def retrieval_pairs(
         return []
     vlad = VLAD.fit([descriptors[n] for n in names], k=min(vocabulary, 8 * len(names)), seed=seed)
     g = np.stack([vlad.encode(descriptors[n]) for n in names])
-    sim = g @ g.T
-    np.fill_diagonal(sim, -np.inf)
-    top = np.argsort(-sim, axis=1)[:, :num]
-    return sorted({tuple(sorted((names[i], names[j]))) for i in range(len(names)) for j in top[i]})
+    pairs = set()
+    for lo in range(0, len(names), 1024):  # blocks of rows: memory linear in the images
+        sim = g[lo : lo + 1024] @ g.T
+        sim[np.arange(len(sim)), np.arange(lo, lo + len(sim))] = -np.inf
+        top = np.argsort(-sim, axis=1)[:, :num]
+        pairs |= {tuple(sorted((names[lo + r], names[j]))) for r in range(len(sim)) for j in top[r]}
+    return sorted(pairs)

@@ -177,6 +177,28 @@ def test_pairs_from_list_exhaustive_and_poses(tmp_path):
     assert ("0", "1") in pairs and all("back" not in p for p in pairs)
 
 
+def test_pose_pairs_in_row_blocks_equal_the_full_matrices():
+    """pose_pairs works on blocks of rows (memory linear in the images); the pairs are those
+    of the N x N distance and angle matrices, across block boundaries too."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    n = 2300  # three blocks
+    R = Rotation.from_rotvec(rng.normal(0, 0.6, (n, 3))).as_matrix()
+    C = rng.uniform(-5, 5, (n, 3))
+    poses = {f"im{k:05d}": np.c_[R[k], -R[k] @ C[k]] for k in range(n)}
+    names = sorted(poses)
+    dist = np.linalg.norm(C[:, None] - C[None], axis=-1)
+    ang = np.degrees(np.arccos(np.clip(R[:, 2] @ R[:, 2].T, -1, 1)))
+    ok = (ang <= 40) & (dist >= 0.3)
+    np.fill_diagonal(ok, False)
+    want = set()
+    for i in range(n):
+        cand = np.flatnonzero(ok[i])
+        want |= {tuple(sorted((names[i], names[j]))) for j in cand[np.argsort(dist[i, cand])][:7]}
+    assert pose_pairs(poses, num_neighbors=7, max_angle=40, min_baseline=0.3) == sorted(want)
+
+
 def random_features(rng, n=50, lines=20, size=(160, 120)):
     return Features(
         keypoints=rng.uniform(0, 100, (n, 2)).astype(np.float32),
@@ -324,6 +346,18 @@ def test_sequential_and_retrieval_pairs(feature_file, tmp_path):
     }
     pairs = retrieval_pairs(desc, 2)
     assert pairs and all(a[:2] == b[:2] for a, b in pairs)  # never across places
+    # more images than one block of rows: the pairs of the full similarity matrix
+    from plloc.retrieval import VLAD
+
+    many = {f"i{k:04d}": unit(rng.standard_normal((8, 32))).astype(np.float32) for k in range(1100)}
+    names = sorted(many)
+    vlad = VLAD.fit([many[n] for n in names], k=64, seed=0)
+    g = np.stack([vlad.encode(many[n]) for n in names])
+    sim = g @ g.T
+    np.fill_diagonal(sim, -np.inf)
+    top = np.argsort(-sim, axis=1)[:, :3]
+    want = sorted({tuple(sorted((names[i], names[j]))) for i in range(len(names)) for j in top[i]})
+    assert retrieval_pairs(many, 3) == want
     out = tmp_path / "pairs.txt"
     proc = plloc_cli("pairs", "--features", feature_file, "--retrieval", 1, "--sequential", 1, "-o", out)
     assert "pairs written" in proc.stdout and len(read_pairs(out)) >= 2
