@@ -197,6 +197,8 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
 
     from plloc.mapping.reconstruction import reconstruct
 
+    (tmp_path / "sfm").mkdir()  # the same features: reconstruct resumes from them
+    shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "sfm" / "features.h5")
     sfm = reconstruct(
         images,
         tmp_path / "sfm",
