@@ -41,6 +41,9 @@ def write_pairs(path: str | Path, pairs: list[tuple[str, str]]) -> None:
     Path(path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
 
 
+_BLOCK = 1024  # rows of the pairing matrices at a time: memory linear in the images (N x N: 3.2 GB at 20k)
+
+
 def pose_pairs(
     cam_from_world: dict[str, np.ndarray],
     num_neighbors: int = 10,
@@ -69,9 +72,8 @@ def pose_pairs(
     centres = -np.einsum("nji,nj->ni", R, t)  # C = -R^T t
     views = R[:, 2, :]  # optical axis (camera z) in world coordinates
     pairs = set()
-    step = 1024  # rows at a time: memory linear in the number of images (N x N was 3 x 3.2 GB at 20k)
-    for lo in range(0, len(names), step):
-        rows = np.arange(lo, min(lo + step, len(names)))
+    for lo in range(0, len(names), _BLOCK):
+        rows = np.arange(lo, min(lo + _BLOCK, len(names)))
         dist = np.linalg.norm(centres[rows, None] - centres[None], axis=-1)
         cos = np.clip(views[rows] @ views.T, -1, 1)
         ok = (np.degrees(np.arccos(cos)) <= max_angle) & (dist >= min_baseline)
@@ -110,8 +112,8 @@ def retrieval_pairs(
     vlad = VLAD.fit([descriptors[n] for n in names], k=min(vocabulary, 8 * len(names)), seed=seed)
     g = np.stack([vlad.encode(descriptors[n]) for n in names])
     pairs = set()
-    for lo in range(0, len(names), 1024):  # blocks of rows: memory linear in the images
-        sim = g[lo : lo + 1024] @ g.T
+    for lo in range(0, len(names), _BLOCK):
+        sim = g[lo : lo + _BLOCK] @ g.T
         sim[np.arange(len(sim)), np.arange(lo, lo + len(sim))] = -np.inf
         top = np.argsort(-sim, axis=1)[:, :num]
         pairs |= {tuple(sorted((names[lo + r], names[j]))) for r in range(len(sim)) for j in top[r]}

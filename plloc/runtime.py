@@ -8,6 +8,7 @@ inside ``site-packages/plloc`` would outlive an uninstall and shadow the next in
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import sys
@@ -117,19 +118,16 @@ class HeapTrimmer:
     640 x 480 image (4.9 GB of huge pages after the 2000 frames of the Stairs-size run) and
     stays flat with a trim every 16 images, at no measurable cost in time (README, *Scale*)."""
 
-    _trim = None
-
     def __init__(self, every: int):
-        self.every, self.calls = max(1, int(every)), 0
-        if HeapTrimmer._trim is None:
-            HeapTrimmer._trim = _malloc_trim()
+        self.every, self.calls, self.trim = max(1, int(every)), 0, _malloc_trim()
 
     def step(self) -> None:
         self.calls += 1
-        if self.calls % self.every == 0 and HeapTrimmer._trim:
-            HeapTrimmer._trim(0)
+        if self.calls % self.every == 0 and self.trim:
+            self.trim(0)
 
 
+@functools.cache
 def _malloc_trim():
     """glibc's ``malloc_trim`` through ctypes, or False (another C library or OS)."""
     if not sys.platform.startswith("linux"):

@@ -18,7 +18,7 @@ import numpy as np
 from ..extractor import Extractor
 from ..io import code_identity, digest, file_sha256
 from ..localization import LocalizationConfig, LocalizationMap, evaluate, localize_variants, write_results
-from ..mapping.colmap import pose_matrix, read_reference, subset_model
+from ..mapping.colmap import pose_matrix, subset_model
 from ..mapping.depth import read_depth_png
 from ..mapping.triangulation import triangulate_scene
 from ..pose import PoseResult, camera_dict
@@ -133,11 +133,13 @@ def build_map(
     if reference is not None:  # the published SfM pseudo ground truth (hloc's layout)
         rec, train_names, _ = published_split(reference)
         sub = subset_model(rec, train_names[::every], reference)
+        names = sorted(im.name for im in sub.images.values())
         ref.mkdir(parents=True, exist_ok=True)
         sub.write_text(str(ref))
     else:
         train = read_split(root, scene, "Train")
         train = {n: p for k, (n, p) in enumerate(sorted(train.items())) if k % every == 0}
+        names = sorted(train)
         with stage("reference model", len(train)):
             reference_model(train, read_camera(d), ref)
     depth = depth_identity = None
@@ -152,7 +154,6 @@ def build_map(
         def depth(name: str):
             return read_depth_png(depth_path(name))
 
-        names = sorted(im.name for im in read_reference(ref).images.values())
         depth_identity = digest(
             {n: file_sha256(depth_path(n)) if depth_path(n).is_file() else None for n in names}
         )

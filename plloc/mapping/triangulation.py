@@ -175,8 +175,8 @@ _LINE_FILES = ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png")
 
 
 def mapping_code_identity() -> dict:
-    """The code between the stage files and the map: plloc's mapping modules (sha256) and
-    the versions of plloc, pycolmap, numpy and scipy."""
+    """The code between the stage files and the map: plloc's modules on that path (sha256)
+    and the versions of the libraries they run on."""
     from .. import evaluation_lines3d, geometry, image, io, viz
     from . import _lines3d_core, colmap, depth, export, lines3d
 
@@ -201,9 +201,7 @@ def map_inputs(
     reference model (cameras, poses), the images (COLMAP colours the points from them), the
     features' identity and per-image digests, the content of every pair's matches, the
     options, the depth maps and the code."""
-    with FeatureFile(features) as ff:
-        feats = {im.name: ff.digest(im.name) for im in rec.images.values()}
-        fid = ff.identity_digest
+    fid, feats = _feature_digests(rec, features)
     per_pair = [
         [a, b, array_digest(*(getattr(m, f.name) for f in fields(m)))]
         for (a, b), m in sorted(pair_matches.items())
@@ -221,6 +219,12 @@ def map_inputs(
             "code": mapping_code_identity(),
         }
     )
+
+
+def _feature_digests(rec, features: Path) -> tuple[str, dict[str, str]]:
+    """(identity digest of the features file, image name -> features digest) of the model's images."""
+    with FeatureFile(features) as ff:
+        return ff.identity_digest, {im.name: ff.digest(im.name) for im in rec.images.values()}
 
 
 def _output_digests(output: Path, files: list[Path]) -> dict[str, str]:
@@ -267,9 +271,7 @@ def write_map_identity(
     """``map.json``: which features (digests), model and lines make this map; with
     ``inputs``, also the digest of what built it and the sha256 of the files written (the
     model, database, lines and exports), so an unchanged rerun can reuse them."""
-    with FeatureFile(features) as ff:
-        feats = {im.name: ff.digest(im.name) for im in rec.images.values()}
-        fid = ff.identity_digest
+    fid, feats = _feature_digests(rec, features)
     record = {
         "plloc_map": 1,
         "features_identity": fid,
