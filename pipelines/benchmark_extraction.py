@@ -134,6 +134,7 @@ def main() -> None:
 
     from plloc.extractor import cpu_has_native_bf16, cpu_supports_bf16, load_model
     from plloc.lines import detect_lines
+    from plloc.models import upal as U
     from plloc.models.upal import UPAL
 
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
@@ -173,7 +174,11 @@ def main() -> None:
     net = UPAL().eval()
     x = torch.rand(1, 3, 800, 800)
     with torch.inference_mode():
-        t32 = timeit(lambda: net.forward_dense(x), max(3, args.repeats // 2))
+        U.FUSED_NORMALIZE = False  # the plain path: torch's upsampling, concatenation, division
+        try:
+            t32 = timeit(lambda: net.forward_dense(x), max(3, args.repeats // 2))
+        finally:
+            U.FUSED_NORMALIZE = True
         msg = f"network forward 800x800 (random init): fp32 unfused NCHW {t32:.0f} ms"
         fused = net.fused().to(memory_format=torch.channels_last)
         xc = x.contiguous(memory_format=torch.channels_last)
@@ -185,6 +190,19 @@ def main() -> None:
             kind = "native" if cpu_has_native_bf16() else "emulated: no BF16 hardware"
             msg += f"; bf16 ({kind}) {t16:.0f} ms ({t32 / t16:.1f}x faster)"
     print(msg)
+    # the fp32 floor: the distance-field head against this CPU's measured GEMM peak
+    with torch.inference_mode():
+        a, b = torch.randn(4096, 4096), torch.randn(4096, 4096)
+        peak = 2 * 4096**3 / (timeit(lambda: a @ b, 3) / 1000) / 1e9
+        fn = fused.forward_dense(xc).features
+        t_head = timeit(lambda: fused.distance_field_branch(fn), max(3, args.repeats // 2))
+    macs = 800 * 800 * sum(m.weight[0].numel() * m.out_channels for m in fused.distance_field_branch
+                           if isinstance(m, torch.nn.Conv2d))  # fmt: skip
+    print(
+        f"fp32 floor at 800x800: distance-field head {macs / 1e9:.1f} GMAC in {t_head:.0f} ms = "
+        f"{2 * macs / t_head / 1e6:.0f} GFLOP/s; fp32 GEMM peak {peak:.0f} GFLOP/s "
+        f"(the head alone needs >= {2 * macs / peak / 1e6:.0f} ms at that peak)"
+    )
     big = max(args.sizes, key=lambda s: np.prod([int(v) for v in s.split("x")]))
     print(f"peak memory of one extraction at {big} (fresh process): {peak_memory(big, args.weights):.0f} MB")
 

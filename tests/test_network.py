@@ -241,11 +241,18 @@ def test_fast_cpu_paths_match_the_reference():
     fused = net.fused()
     x = torch.rand(1, 3, 96, 128)
     with torch.inference_mode():
-        ref, out = net.forward_dense(x), fused.forward_dense(x)
+        U.FUSED_NORMALIZE = False  # the reference: torch's upsampling, concatenation, division
+        try:
+            ref = net.forward_dense(x)
+        finally:
+            U.FUSED_NORMALIZE = True
+        out = fused.forward_dense(x)
         for k in ("heatmap", "features", "distance_field"):
             assert torch.allclose(getattr(ref, k).float(), getattr(out, k).float(), atol=2e-4), k
         xc = x.contiguous(memory_format=torch.channels_last)
         out_cl = fused.to(memory_format=torch.channels_last).forward_dense(xc)  # the fp32 CPU default
+        assert out_cl.features.dtype == torch.float32
+        assert out_cl.features.is_contiguous(memory_format=torch.channels_last)
         for k in ("heatmap", "features", "distance_field"):
             assert torch.allclose(getattr(ref, k).float(), getattr(out_cl, k).float(), atol=2e-4), k
         n_cl, f_cl = net.to(memory_format=torch.channels_last), fused.to(memory_format=torch.channels_last)

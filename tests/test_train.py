@@ -184,6 +184,34 @@ def test_paired_batches_and_finetune_stage(tiny_setup, tmp_path):
         Trainer(TrainConfig.from_file(ft))
 
 
+def test_training_only_the_score_head(tiny_setup, tmp_path):
+    """``trainable`` freezes the other modules: their weights and BatchNorm statistics stay
+    bit-identical (so descriptors and distance field are unchanged), the score head moves;
+    the keypoint reprojection term alone asks for warp pairs."""
+    Trainer(TrainConfig.from_file(tiny_setup)).train()
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"init": "run/out/last.pt", "out": "run/head", "trainable": ["keypoint_and_junction_branch"]})
+    raw.update({"w_df": 0.0, "w_desc": 0.0, "w_reproj": 1.0, "steps": 2, "lr": 0.01, "desc_keypoints": 64})
+    cfg = tmp_path / "head.json"
+    cfg.write_text(json.dumps(raw))
+    first = torch.load(tmp_path / "run" / "out" / "last.pt", weights_only=True)["model"]
+    trainer = Trainer(TrainConfig.from_file(cfg))
+    trainer.train()
+    after = trainer.net.state_dict()
+    head = [k for k in first if k.startswith("keypoint_and_junction_branch.")]
+    frozen = [k for k in first if k not in head]
+    assert any("running_mean" in k for k in frozen)  # BN statistics are among the frozen state
+    assert all(torch.equal(first[k], after[k]) for k in frozen)
+    assert any(not torch.equal(first[k], after[k]) for k in head)
+    log = (tmp_path / "run" / "head" / "log.csv").read_text().splitlines()
+    assert "reproj" in log[0] and len(log) == 3
+    for bad in (["encoder"], []):
+        raw.update({"trainable": bad, "out": "run/bad"})
+        cfg.write_text(json.dumps(raw))
+        with pytest.raises(ValueError, match="trainable"):
+            Trainer(TrainConfig.from_file(cfg))
+
+
 def test_bad_training_config(tmp_path):
     p = tmp_path / "c.json"
     p.write_text('{"stepz": 3}')

@@ -107,6 +107,37 @@ def bilinear_rows(table: np.ndarray, h: int, w: int, pts: np.ndarray, bf16: bool
     return out
 
 
+@njit(cache=True, inline="always")
+def _upsample_into(acc, base, low, i, j, h, w):
+    """Bilinear (align_corners=True) value of the h_l x w_l x C_l map ``low`` at output
+    pixel (i, j) of an h x w grid, written to acc[base:base + C_l]; returns base + C_l."""
+    hl, wl, cl = low.shape
+    sy = i * (hl - 1) / (h - 1) if h > 1 else 0.0
+    sx = j * (wl - 1) / (w - 1) if w > 1 else 0.0
+    y0, x0 = int(sy), int(sx)
+    y1, x1 = min(y0 + 1, hl - 1), min(x0 + 1, wl - 1)
+    ly, lx = np.float32(sy - y0), np.float32(sx - x0)
+    w00, w01 = (1 - ly) * (1 - lx), (1 - ly) * lx
+    w10, w11 = ly * (1 - lx), ly * lx
+    a, b, c, d = low[y0, x0], low[y0, x1], low[y1, x0], low[y1, x1]
+    for k in range(cl):
+        acc[base + k] = w00 * a[k] + w01 * b[k] + w10 * c[k] + w11 * d[k]
+    return base + cl
+
+
+@njit(cache=True, inline="always")
+def _lows_and_norm(acc, c0, low1, low2, low3, i, j, h, w):
+    """acc[c0:] = the three upsampled lower-resolution parts at pixel (i, j); returns the
+    L2 norm of the whole acc (floored at 1e-12)."""
+    base = _upsample_into(acc, c0, low1, i, j, h, w)
+    base = _upsample_into(acc, base, low2, i, j, h, w)
+    _upsample_into(acc, base, low3, i, j, h, w)
+    s = np.float32(0.0)
+    for k in range(acc.shape[0]):
+        s += acc[k] * acc[k]
+    return np.float32(max(math.sqrt(s), 1e-12))
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def _upsample_cat_normalize(full, low1, low2, low3, out, norm, fbits, fvals):
     """Per output pixel: the full-resolution part's channels (bf16 bits), the three
@@ -124,24 +155,7 @@ def _upsample_cat_normalize(full, low1, low2, low3, out, norm, fbits, fvals):
                 bits[k] = np.uint32(full[i, j, k]) << 16
             for k in range(c0):
                 acc[k] = vals[k]
-            base = c0
-            for low in (low1, low2, low3):
-                hl, wl, cl = low.shape
-                sy = i * (hl - 1) / (h - 1) if h > 1 else 0.0
-                sx = j * (wl - 1) / (w - 1) if w > 1 else 0.0
-                y0, x0 = int(sy), int(sx)
-                y1, x1 = min(y0 + 1, hl - 1), min(x0 + 1, wl - 1)
-                ly, lx = np.float32(sy - y0), np.float32(sx - x0)
-                w00, w01 = (1 - ly) * (1 - lx), (1 - ly) * lx
-                w10, w11 = ly * (1 - lx), ly * lx
-                a, b, c, d = low[y0, x0], low[y0, x1], low[y1, x0], low[y1, x1]
-                for k in range(cl):
-                    acc[base + k] = w00 * a[k] + w01 * b[k] + w10 * c[k] + w11 * d[k]
-                base += cl
-            s = np.float32(0.0)
-            for k in range(ctot):
-                s += acc[k] * acc[k]
-            n = np.float32(max(math.sqrt(s), 1e-12))
+            n = _lows_and_norm(acc, c0, low1, low2, low3, i, j, h, w)
             norm[i, j] = n
             inv = np.float32(1.0) / n
             for k in range(ctot):
@@ -153,9 +167,30 @@ def _upsample_cat_normalize(full, low1, low2, low3, out, norm, fbits, fvals):
                 )
 
 
+@njit(cache=True, parallel=True, nogil=True)
+def _upsample_cat_normalize_f32(full, low1, low2, low3, out, norm):
+    """The float32 version of ``_upsample_cat_normalize``: ``full`` and ``out`` float32."""
+    h, w, c0 = full.shape
+    ctot = out.shape[2]
+    for i in prange(h):
+        acc = np.empty(ctot, np.float32)
+        for j in range(w):
+            for k in range(c0):
+                acc[k] = full[i, j, k]
+            n = _lows_and_norm(acc, c0, low1, low2, low3, i, j, h, w)
+            norm[i, j] = n
+            inv = np.float32(1.0) / n
+            for k in range(ctot):
+                out[i, j, k] = acc[k] * inv
+
+
 def upsample_cat_normalize(full, lows, out, norm) -> None:
-    """See ``_upsample_cat_normalize``: ``full`` H x W x C0 uint16 (bf16 bits), ``lows``
-    three h_k x w_k x C_k float32, ``out`` H x W x C uint16, ``norm`` H x W float32."""
+    """See ``_upsample_cat_normalize``: ``full`` H x W x C0 and ``out`` H x W x C, either
+    both uint16 (bf16 bits) or both float32; ``lows`` three h_k x w_k x C_k float32;
+    ``norm`` H x W float32."""
+    if out.dtype == np.float32:
+        _upsample_cat_normalize_f32(full, lows[0], lows[1], lows[2], out, norm)
+        return
     c = max(out.shape[2], 1)
     bits = np.empty((config.NUMBA_NUM_THREADS, c), np.uint32)
     _upsample_cat_normalize(full, lows[0], lows[1], lows[2], out, norm, bits, bits.view(np.float32))

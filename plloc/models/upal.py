@@ -21,7 +21,7 @@ from .deform import DeformConv3x3
 DF_RADIUS = 5.0  # r: the distance field is predicted in (0, r] pixels
 # SDDH's GEMMs in bf16 when the feature map is bf16 (CPU inference)
 SDDH_BF16_GEMM = True
-# CPU bf16 inference: upsampling, concatenation and normalisation of Fn in one numba pass
+# CPU inference (fp32 or bf16): upsampling, concatenation and normalisation of Fn in one numba pass
 FUSED_NORMALIZE = True
 
 
@@ -143,24 +143,30 @@ class Encoder(nn.Module):
             _selu(c(x)) for c, x in ((self.conv1, x1), (self.conv2, x2), (self.conv3, x3), (self.conv4, x4))
         ]
 
-    def normalized(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """CPU bf16 inference: (Fn, ||F||) at once, the upsampling, concatenation and
+    def normalized(self, image: torch.Tensor, bf16: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        """CPU inference: (Fn, ||F||) at once, the upsampling, concatenation and
         normalisation fused in one pass (``_sample_core.upsample_cat_normalize``) instead of
-        five full-resolution buffers. Fn: B x 128 x H x W bf16 channels_last; norm: B x 1 x H x W."""
+        five full-resolution buffers. Fn: B x 128 x H x W channels_last, bf16 when ``bf16``
+        (autocast) else float32; norm: B x 1 x H x W float32."""
         from ._sample_core import upsample_cat_normalize
 
         parts = self.parts(image)
         b, _, h, w = parts[0].shape
         ctot = sum(p.shape[1] for p in parts)
-        out = torch.empty((b, ctot, h, w), dtype=torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        dtype = torch.bfloat16 if bf16 else torch.float32
+        out = torch.empty((b, ctot, h, w), dtype=dtype, memory_format=torch.channels_last)
         norm = torch.empty((b, 1, h, w), dtype=torch.float32)
 
-        def bits(t):  # B x C x H x W bf16 -> H x W x C uint16 view (image k)
-            return t.permute(0, 2, 3, 1).contiguous().view(torch.int16).numpy().view(np.uint16)
+        def hwc(t):  # B x C x H x W -> B x H x W x C numpy (bf16 as its uint16 bits)
+            t = t.permute(0, 2, 3, 1)
+            return (
+                t.contiguous().view(torch.int16).numpy().view(np.uint16) if bf16 else t.contiguous().numpy()
+            )
 
-        full = bits(parts[0].to(torch.bfloat16))
+        full = hwc(parts[0].to(dtype))
         lows = [p.float().permute(0, 2, 3, 1).contiguous().numpy() for p in parts[1:]]  # small maps
-        ob = out.permute(0, 2, 3, 1).view(torch.int16).numpy().view(np.uint16)
+        ob = out.permute(0, 2, 3, 1)
+        ob = ob.view(torch.int16).numpy().view(np.uint16) if bf16 else ob.numpy()
         for k in range(b):
             upsample_cat_normalize(full[k], [v[k] for v in lows], ob[k], norm[k, 0].numpy())
         return out, norm
@@ -461,15 +467,15 @@ class UPAL(nn.Module):
         if ph or pw:
             image = F.pad(image, (left, pw - left, top, ph - top), mode="replicate")
         crop = (slice(None), slice(None), slice(top, top + h), slice(left, left + w))
+        bf16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
         fused = (
             FUSED_NORMALIZE
             and not torch.is_grad_enabled()
             and image.device.type == "cpu"
-            and torch.is_autocast_enabled("cpu")
-            and torch.get_autocast_dtype("cpu") == torch.bfloat16
+            and (bf16 or (image.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")))
         )
-        if fused:  # CPU bf16 inference: Fn and its norm in one pass; heat from Fn x norm
-            fn_full, norm = self.encoder_backbone.normalized(image)
+        if fused:  # CPU inference (fp32 or bf16): Fn and its norm in one pass; heat from Fn x norm
+            fn_full, norm = self.encoder_backbone.normalized(image, bf16)
             heat = self.keypoint_and_junction_branch(fn_full, scale=norm)
             fn = fn_full[crop]
         else:

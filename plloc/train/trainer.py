@@ -13,6 +13,9 @@ descriptors (``w_desc_nce``) and ALIKED's keypoint reprojection term (``w_reproj
 soft-argmax keypoints of one warp, mapped into the other, should land on that warp's
 keypoints), both on batches of warp pairs.
 
+``trainable`` limits training to some top-level modules (e.g. only the score head); the
+others keep their weights and BatchNorm statistics.
+
 Runs on CPU (bf16 autocast) or CUDA; resumes from ``<out>/last.pt``; evaluates on held-out
 images (synthetic homography pairs, never the evaluation scenes) every ``eval_every`` steps.
 """
@@ -98,6 +101,9 @@ class TrainConfig:
     device: str = "auto"
     precision: str = "auto"  # auto: bf16 autocast where supported, fp32 otherwise
     threads: int = 0  # torch CPU threads; 0 = torch's default
+    # train only the parameters of these top-level modules (e.g. the score head
+    # "keypoint_and_junction_branch"); the others stay frozen, in eval mode. None: all.
+    trainable: list[str] | None = None
 
     @classmethod
     def from_file(cls, path: str | Path, **overrides) -> TrainConfig:
@@ -254,7 +260,21 @@ class Trainer:
         ]
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=conf.lr, weight_decay=conf.weight_decay)
+        modules = dict(self.net.named_children())
+        unknown = sorted(set(conf.trainable or []) - set(modules))
+        if conf.trainable is not None and (unknown or not conf.trainable):
+            raise ValueError(
+                f"trainable {conf.trainable}: name one or more of {', '.join(modules)}"
+                + (f" ({', '.join(unknown)} is not a module of the network)" if unknown else "")
+                + ", or leave it out to train everything."
+            )
+        self.frozen = [
+            m for n, m in modules.items() if conf.trainable is not None and n not in conf.trainable
+        ]
+        for m in self.frozen:
+            m.requires_grad_(False)
+        params = [p for p in self.net.parameters() if p.requires_grad]
+        self.opt = torch.optim.Adam(params, lr=conf.lr, weight_decay=conf.weight_decay)
         self.step = 0
         self.rng = np.random.default_rng(conf.seed)
         # what a resumed run must share with the run it continues (content, not names)
@@ -339,7 +359,7 @@ class Trainer:
                 heats.append(out.heatmap.float())
                 if t is self.desc_teacher:
                     fn = out.features
-            if fn is None:
+            if fn is None and self.conf.w_desc > 0:  # the descriptor targets need its map
                 fn = self.desc_teacher.forward_dense(image).features
         return torch.stack(heats).amax(0), fn
 
@@ -358,13 +378,18 @@ class Trainer:
                 else:
                     kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
                 keypoints.append(kpts.detach().float())
-                descs.append(self.net.descriptor_branch(out.features[b], kpts))
-                with torch.no_grad():
-                    tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
+                if conf.w_desc > 0 or conf.w_desc_nce > 0:
+                    descs.append(self.net.descriptor_branch(out.features[b], kpts))
+                if conf.w_desc > 0:
+                    with torch.no_grad():
+                        tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
         heat = weighted_bce(out.heatmap.float(), target, conf.lambda_bce)
         dfl = df_loss(out.distance_field.float(), batch["df"], batch["df_valid"], conf.df_min)
-        d, td = torch.cat(descs).float(), torch.cat(tdescs).float()
-        desc = (d - td).abs().sum(1).mean() if len(d) else heat * 0
+        if tdescs:
+            d, td = torch.cat(descs).float(), torch.cat(tdescs).float()
+            desc = (d - td).abs().sum(1).mean() if len(d) else heat * 0
+        else:
+            desc = heat.detach() * 0
         total = conf.w_heat * heat + conf.w_df * dfl + conf.w_desc * desc
         out_losses = {"total": total, "heat": heat, "df": dfl, "desc": desc}
         if conf.w_desc_nce > 0 and "H" in batch:
@@ -395,6 +420,12 @@ class Trainer:
                 out_losses["total"] = out_losses["total"] + conf.w_reproj * rp
                 out_losses["reproj"] = rp
         return out_losses
+
+    def _train_mode(self) -> None:
+        """Training mode, but frozen modules keep their BatchNorm statistics (eval mode)."""
+        self.net.train()
+        for m in self.frozen:
+            m.eval()
 
     # ---- evaluation -------------------------------------------------------------------
     @torch.no_grad()
@@ -432,13 +463,13 @@ class Trainer:
                     )
                 )
             )
-        self.net.train()
+        self._train_mode()
         return {"mma3": float(np.mean(mma)) if mma else 0.0, "df_l1": float(np.mean(dfs))}
 
     # ---- loop ---------------------------------------------------------------------------
     def train(self, max_minutes: float | None = None) -> Path:
         conf = self.conf
-        self.net.train()
+        self._train_mode()
         if self.device.type == "cpu":
             self.net = self.net.to(memory_format=torch.channels_last)
         log_path, eval_path = self.out / "log.csv", self.out / "eval.csv"
@@ -449,7 +480,11 @@ class Trainer:
                 g["lr"] = lr_at(self.step, conf)
             batch = self._to_device(
                 self.train_set.batch(
-                    self.rng, conf.batch_size, conf.crop, self.params, pairs=conf.w_desc_nce > 0
+                    self.rng,
+                    conf.batch_size,
+                    conf.crop,
+                    self.params,
+                    pairs=conf.w_desc_nce > 0 or conf.w_reproj > 0,
                 )
             )
             t0 = time.time()
