@@ -205,7 +205,7 @@ def test_training_only_the_score_head(tiny_setup, tmp_path):
     assert any(not torch.equal(first[k], after[k]) for k in head)
     log = (tmp_path / "run" / "head" / "log.csv").read_text().splitlines()
     assert "reproj" in log[0] and len(log) == 3
-    for bad in (["encoder"], []):
+    for bad in (["encoder"], [], "keypoint_and_junction_branch", [1], [[1]]):
         raw.update({"trainable": bad, "out": "run/bad"})
         cfg.write_text(json.dumps(raw))
         with pytest.raises(ValueError, match="trainable"):

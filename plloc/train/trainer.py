@@ -261,12 +261,15 @@ class Trainer:
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
         modules = dict(self.net.named_children())
-        unknown = sorted(set(conf.trainable or []) - set(modules))
-        if conf.trainable is not None and (unknown or not conf.trainable):
+        names = conf.trainable
+        if names is not None and (
+            not isinstance(names, list)
+            or not names
+            or any(not isinstance(n, str) or n not in modules for n in names)
+        ):
             raise ValueError(
-                f"trainable {conf.trainable}: name one or more of {', '.join(modules)}"
-                + (f" ({', '.join(unknown)} is not a module of the network)" if unknown else "")
-                + ", or leave it out to train everything."
+                f"trainable {names!r}: give a list of one or more of {', '.join(modules)}, "
+                "or leave it out to train everything."
             )
         self.frozen = [
             m for n, m in modules.items() if conf.trainable is not None and n not in conf.trainable
