@@ -165,8 +165,7 @@ class Encoder(nn.Module):
 
         full = hwc(parts[0].to(dtype))
         lows = [p.float().permute(0, 2, 3, 1).contiguous().numpy() for p in parts[1:]]  # small maps
-        ob = out.permute(0, 2, 3, 1)
-        ob = ob.view(torch.int16).numpy().view(np.uint16) if bf16 else ob.numpy()
+        ob = hwc(out)  # a view: out is channels_last, so its B x H x W x C permutation is contiguous
         for k in range(b):
             upsample_cat_normalize(full[k], [v[k] for v in lows], ob[k], norm[k, 0].numpy())
         return out, norm

@@ -216,6 +216,19 @@ def _save(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
+def _check_trainable(names) -> None:
+    modules = [n for n, _ in UPAL().named_children()]
+    if names is not None and (
+        not isinstance(names, list)
+        or not names
+        or any(not isinstance(n, str) or n not in modules for n in names)
+    ):
+        raise ValueError(
+            f"trainable {names!r}: give a list of one or more of {', '.join(modules)}, "
+            "or leave it out to train everything."
+        )
+
+
 class Trainer:
     def __init__(self, conf: TrainConfig):
         from ..io import read_arrays
@@ -223,6 +236,7 @@ class Trainer:
         from .pseudo_gt import PseudoGTConfig, build_cache, cache_identities, load_training_image
 
         self.conf = conf
+        _check_trainable(conf.trainable)  # before the pseudo-GT and teachers: a bad config fails at once
         if conf.threads:
             torch.set_num_threads(conf.threads)
         self.device = _device(conf.device)
@@ -260,19 +274,8 @@ class Trainer:
         ]
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
-        modules = dict(self.net.named_children())
-        names = conf.trainable
-        if names is not None and (
-            not isinstance(names, list)
-            or not names
-            or any(not isinstance(n, str) or n not in modules for n in names)
-        ):
-            raise ValueError(
-                f"trainable {names!r}: give a list of one or more of {', '.join(modules)}, "
-                "or leave it out to train everything."
-            )
         self.frozen = [
-            m for n, m in modules.items() if conf.trainable is not None and n not in conf.trainable
+            m for n, m in self.net.named_children() if conf.trainable is not None and n not in conf.trainable
         ]
         for m in self.frozen:
             m.requires_grad_(False)
