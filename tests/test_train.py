@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import plloc
-from plloc.models.upal import UPAL
+from plloc.models.upal import UPAL, nms_cells, soft_argmax_at
 from plloc.sample import sample_image
 from plloc.train.data import warp_sample
 from plloc.train.homography import HomographyParams, sample_quad
@@ -210,6 +210,63 @@ def test_training_only_the_score_head(tiny_setup, tmp_path):
         cfg.write_text(json.dumps(raw))
         with pytest.raises(ValueError, match="trainable"):
             Trainer(TrainConfig.from_file(cfg))
+
+
+def test_feature_hint(tiny_setup, tmp_path):
+    """``w_feat``: the adapter starts at the least-squares fit (the student as its own
+    teacher: the identity, cosine 1), the term is logged, the adapter is resumed from the
+    checkpoint but never exported, and the option needs a teacher."""
+    Trainer(TrainConfig.from_file(tiny_setup)).train()
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"init": "run/out/last.pt", "feat_teacher": "run/out/last.pt", "w_feat": 5.0})
+    raw.update({"out": "run/feat", "steps": 2, "desc_keypoints": 64})
+    cfg = tmp_path / "feat.json"
+    cfg.write_text(json.dumps(raw))
+    trainer = Trainer(TrainConfig.from_file(cfg))
+    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params))
+    eye = torch.eye(128)[:, :, None, None]
+    trainer.adapter.weight.data.normal_()
+    assert trainer.fit_adapter([batch]) > 0.999
+    assert torch.allclose(trainer.adapter.weight, eye, atol=1e-3)
+    trainer.adapter.weight.data.normal_()
+    trainer.train()  # fits the adapter before its first step, then trains it with the student
+    assert "feat" in (tmp_path / "run" / "feat" / "log.csv").read_text().splitlines()[0].split(",")
+    adapter = trainer.adapter.weight.detach().clone()
+    assert torch.allclose(adapter, eye, atol=0.05) and not torch.equal(adapter, eye)
+    resumed = Trainer(TrainConfig.from_file(cfg, steps=3))
+    assert resumed.step == 2 and torch.equal(resumed.adapter.weight, adapter)
+    w = export_weights(tmp_path / "run" / "feat" / "last.pt", tmp_path / "w" / "m.pt")
+    assert not any("adapter" in k for k in torch.load(w, weights_only=True)["model"])
+    raw.update({"feat_teacher": None, "out": "run/feat2"})
+    cfg.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match="feat_teacher"):
+        Trainer(TrainConfig.from_file(cfg))
+
+
+def test_keypoint_placement_term(tiny_setup):
+    """``w_kp``: soft-argmax in the teacher's NMS windows; zero offset on a blob centred on
+    its cell, the right sign off it; the term is logged and reaches the score head."""
+    yy, xx = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    for dx, dy in ((0.0, 0.0), (0.3, -0.2)):
+        blob = torch.exp(-((xx - 10 - dx) ** 2 + (yy - 20 - dy) ** 2) / 2)[None]
+        rows, cols = nms_cells(blob, 5, 2)
+        assert (int(rows[0]), int(cols[0])) == (20, 10)
+        k, _ = soft_argmax_at(blob, rows[:1], cols[:1], 2, temperature=0.1)
+        off = k[0] - torch.tensor([10.0, 20.0])
+        if dx == 0:
+            assert off.abs().max() < 1e-5
+        else:
+            assert off[0] > 0.1 and off[1] < -0.05 and off.abs().max() < 0.5
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"w_kp": 1.0, "out": "run/kp"})
+    tiny_setup.write_text(json.dumps(raw))
+    trainer = Trainer(TrainConfig.from_file(tiny_setup))
+    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params))
+    losses = trainer.losses(batch)
+    assert "kp" in losses and torch.isfinite(losses["kp"]) and losses["kp"] > 0
+    losses["kp"].backward()
+    head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
+    assert head.grad is not None and head.grad.abs().sum() > 0
 
 
 def test_bad_training_config(tmp_path):

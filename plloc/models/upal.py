@@ -514,6 +514,49 @@ def simple_nms(scores: torch.Tensor, radius: int) -> torch.Tensor:
     return torch.where(max_mask, scores, zeros)
 
 
+def nms_cells(
+    heatmap: torch.Tensor, max_keypoints: int, radius: int, threshold: float = 0.0, fast_nms: bool = True
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """DKD's detection: rows and columns of the highest NMS maxima of a 1 x H x W heatmap
+    (at least ``radius`` px from the border, score above ``threshold``), best first."""
+    _, h, w = heatmap.shape
+    if heatmap.device.type == "cpu" and fast_nms:
+        from ._nms_core import topk_nms  # the same top-k maxima, several times faster here
+
+        h32 = heatmap[0].detach().float().contiguous().numpy()
+        nms = torch.from_numpy(topk_nms(h32, radius, max_keypoints, radius))
+    else:
+        nms = simple_nms(heatmap[None].detach(), radius)[0, 0]
+    nms[:radius], nms[h - radius :] = 0, 0
+    nms[:, :radius], nms[:, w - radius :] = 0, 0
+    flat = nms.reshape(-1)
+    top = torch.topk(flat, min(max_keypoints, flat.numel()))
+    idx = top.indices[top.values > threshold]
+    return idx // w, idx % w
+
+
+def soft_argmax_at(
+    heatmap: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, radius: int, temperature: float = 0.1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """DKD's sub-pixel refinement: the soft-argmax of a 1 x H x W heatmap in the
+    (2r+1)^2 windows centred on the given cells (at least ``radius`` px from the border).
+    Returns keypoints N x 2 (x, y, integer pixel centres; differentiable in the heatmap)
+    and their dispersity N."""
+    ks = 2 * radius + 1
+    r = torch.arange(-radius, radius + 1, device=heatmap.device)
+    pr = (rows[:, None, None] + r[None, :, None]).expand(-1, ks, ks)
+    pc = (cols[:, None, None] + r[None, None, :]).expand(-1, ks, ks)
+    patch = heatmap[0][pr, pc].reshape(-1, ks * ks)  # N x ks^2
+    grid = torch.stack(torch.meshgrid(r, r, indexing="ij"), dim=-1).reshape(-1, 2).flip(-1)
+    grid = grid.to(patch.dtype)  # (dx, dy) per window cell
+    wts = torch.exp((patch - patch.max(dim=1, keepdim=True).values.detach()) / temperature)
+    wsum = wts.sum(dim=1, keepdim=True)
+    offset = wts @ grid / wsum
+    disp = (wts * (((grid[None] - offset[:, None]) / radius) ** 2).sum(-1)).sum(1) / wsum[:, 0]
+    kpts = torch.stack([cols, rows], dim=1).to(patch.dtype) + offset
+    return kpts, disp
+
+
 def dkd(
     heatmap: torch.Tensor,
     max_keypoints: int,
@@ -529,35 +572,11 @@ def dkd(
     same top keypoints (``_nms_core.topk_nms``); False runs ``simple_nms``.
     """
     _, h, w = heatmap.shape
-    if heatmap.device.type == "cpu" and fast_nms:
-        from ._nms_core import topk_nms  # the same top-k maxima, several times faster here
-
-        h32 = heatmap[0].detach().float().contiguous().numpy()
-        nms = torch.from_numpy(topk_nms(h32, radius, max_keypoints, radius))
-    else:
-        nms = simple_nms(heatmap[None].detach(), radius)[0, 0]
-    nms[:radius], nms[h - radius :] = 0, 0
-    nms[:, :radius], nms[:, w - radius :] = 0, 0
-    flat = nms.reshape(-1)
-    k = min(max_keypoints, flat.numel())
-    top = torch.topk(flat, k)
-    idx = top.indices[top.values > threshold]
-    if idx.numel() == 0:
+    rows, cols = nms_cells(heatmap, max_keypoints, radius, threshold, fast_nms)
+    if rows.numel() == 0:
         z = heatmap.new_zeros((0,))
         return heatmap.new_zeros((0, 2)), z, z
-    ks = 2 * radius + 1
-    r = torch.arange(-radius, radius + 1, device=heatmap.device)
-    rows, cols = idx // w, idx % w
-    pr = (rows[:, None, None] + r[None, :, None]).expand(-1, ks, ks)
-    pc = (cols[:, None, None] + r[None, None, :]).expand(-1, ks, ks)
-    patch = heatmap[0][pr, pc].reshape(-1, ks * ks)  # N x ks^2 (inside: borders are zeroed)
-    grid = torch.stack(torch.meshgrid(r, r, indexing="ij"), dim=-1).reshape(-1, 2).flip(-1)
-    grid = grid.to(patch.dtype)  # (dx, dy) per window cell
-    wts = torch.exp((patch - patch.max(dim=1, keepdim=True).values.detach()) / temperature)
-    wsum = wts.sum(dim=1, keepdim=True)
-    offset = wts @ grid / wsum
-    disp = (wts * (((grid[None] - offset[:, None]) / radius) ** 2).sum(-1)).sum(1) / wsum[:, 0]
-    kpts = torch.stack([cols, rows], dim=1).to(patch.dtype) + offset
+    kpts, disp = soft_argmax_at(heatmap, rows, cols, radius, temperature)
     kpn = kpts / kpts.new_tensor([max(w - 1, 1), max(h - 1, 1)]) * 2 - 1
     scores = F.grid_sample(heatmap[None], kpn.view(1, 1, -1, 2), mode="bilinear", align_corners=True)
     return kpts, scores.view(-1), disp

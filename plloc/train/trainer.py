@@ -11,7 +11,12 @@ Losses (upal-spec section A):
 Beyond the paper (off unless their weights are set): a cross-view InfoNCE term on the
 descriptors (``w_desc_nce``) and ALIKED's keypoint reprojection term (``w_reproj``: the
 soft-argmax keypoints of one warp, mapped into the other, should land on that warp's
-keypoints), both on batches of warp pairs.
+keypoints), both on batches of warp pairs; keypoint placement (``w_kp``: in the windows of
+the teacher's NMS maxima the student's soft-argmax should give the teacher's sub-pixel
+keypoints); and a feature hint (``w_feat``, FitNets-style):
+a 1x1 adapter of the student's Fn should give ``feat_teacher``'s Fn (per-pixel cosine), so
+the encoder learns what the teacher's score head reads, not only its output. The adapter
+lives in the trainer (its checkpoints' ``train_state``), never in the exported model.
 
 ``trainable`` limits training to some top-level modules (e.g. only the score head); the
 others keep their weights and BatchNorm statistics.
@@ -40,7 +45,7 @@ from ..config import config_from_dict
 from ..evaluation import point_errors
 from ..io import digest
 from ..matching import match_points
-from ..models.upal import DF_RADIUS, UPAL, dkd
+from ..models.upal import DF_RADIUS, UPAL, dkd, nms_cells, soft_argmax_at
 from ..models.weights import load_network, sha256
 from .homography import HomographyParams
 
@@ -86,6 +91,12 @@ class TrainConfig:
     # keypoint reprojection (ALIKED): mutual nearest keypoints within reproj_max_dist px
     w_reproj: float = 0.0
     reproj_max_dist: float = 3.0
+    # keypoint placement (beyond the paper): the student's soft-argmax in the windows of the
+    # teacher's top desc_keypoints NMS maxima should land on the teacher's sub-pixel keypoints
+    w_kp: float = 0.0
+    # feature hint (beyond the paper): 1 - cos(A Fn_student, Fn_teacher) per pixel, A a 1x1 adapter
+    w_feat: float = 0.0
+    feat_teacher: str | None = None
     desc_keypoints: int = 1000
     nms_radius: int = 2
     max_rotation: float = 0.8
@@ -123,6 +134,7 @@ class TrainConfig:
         conf.heat_teachers = [rel(p) for p in conf.heat_teachers]
         conf.df_cache, conf.out = rel(conf.df_cache), rel(conf.out)
         conf.init = None if conf.init is None else rel(conf.init)
+        conf.feat_teacher = None if conf.feat_teacher is None else rel(conf.feat_teacher)
         return conf
 
     @classmethod
@@ -237,6 +249,8 @@ class Trainer:
 
         self.conf = conf
         _check_trainable(conf.trainable)  # before the pseudo-GT and teachers: a bad config fails at once
+        if conf.w_feat > 0 and conf.feat_teacher is None:
+            raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
         if conf.threads:
             torch.set_num_threads(conf.threads)
         self.device = _device(conf.device)
@@ -272,14 +286,25 @@ class Trainer:
             self.desc_teacher if Path(p) == Path(conf.desc_teacher) else _load_teacher(p, self.device)
             for p in conf.heat_teachers
         ]
+        self.feat_teacher = None
+        if conf.w_feat > 0:
+            known = {Path(conf.desc_teacher): self.desc_teacher}
+            known.update(zip(map(Path, conf.heat_teachers), self.heat_teachers, strict=True))
+            feat = Path(conf.feat_teacher)
+            self.feat_teacher = known[feat] if feat in known else _load_teacher(str(feat), self.device)
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
+        # the feature hint's adapter (trained with the student, not part of the model)
+        self.adapter = torch.nn.Conv2d(128, 128, 1, bias=False).to(self.device)
+        torch.nn.init.eye_(self.adapter.weight.data[:, :, 0, 0])
         self.frozen = [
             m for n, m in self.net.named_children() if conf.trainable is not None and n not in conf.trainable
         ]
         for m in self.frozen:
             m.requires_grad_(False)
         params = [p for p in self.net.parameters() if p.requires_grad]
+        if conf.w_feat > 0:
+            params += list(self.adapter.parameters())
         self.opt = torch.optim.Adam(params, lr=conf.lr, weight_decay=conf.weight_decay)
         self.step = 0
         self.rng = np.random.default_rng(conf.seed)
@@ -288,6 +313,7 @@ class Trainer:
             "init_sha256": sha256(Path(conf.init)) if conf.init and Path(conf.init).is_file() else None,
             "desc_teacher_sha256": sha256(Path(conf.desc_teacher)),
             "heat_teachers_sha256": [sha256(Path(p)) for p in conf.heat_teachers],
+            **({"feat_teacher_sha256": sha256(Path(conf.feat_teacher))} if conf.w_feat > 0 else {}),
             "images": digest(cache_identities(paths, pconf)),
         }
         self._resume()
@@ -303,6 +329,7 @@ class Trainer:
                 "step": self.step,
                 "rng": json.dumps(self.rng.bit_generator.state),
                 "torch_rng": torch.get_rng_state(),
+                "adapter": self.adapter.state_dict(),
             },
         }
 
@@ -322,6 +349,8 @@ class Trainer:
         self._check_resume(last, ckpt.get("config", {}))
         self.net.load_state_dict(ckpt["model"])
         st = ckpt["train_state"]
+        if "adapter" in st:
+            self.adapter.load_state_dict(st["adapter"])
         self.opt.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
         self.rng.bit_generator.state = json.loads(st["rng"])
@@ -357,22 +386,30 @@ class Trainer:
         return b
 
     @torch.no_grad()
-    def _teacher_targets(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _teacher_targets(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Heatmap target, the descriptor teacher's Fn and the feature teacher's Fn (None
+        where no loss needs them)."""
         with _autocast(self.device, self.conf.precision):
-            heats, fn = [], None
+            heats, fn, hint = [], None, None
             for t in self.heat_teachers:
                 out = t.forward_dense(image)
                 heats.append(out.heatmap.float())
                 if t is self.desc_teacher:
                     fn = out.features
+                if t is self.feat_teacher:
+                    hint = out.features
             if fn is None and self.conf.w_desc > 0:  # the descriptor targets need its map
                 fn = self.desc_teacher.forward_dense(image).features
-        return torch.stack(heats).amax(0), fn
+                if self.feat_teacher is self.desc_teacher:
+                    hint = fn
+            if hint is None and self.feat_teacher is not None:
+                hint = self.feat_teacher.forward_dense(image).features
+        return torch.stack(heats).amax(0), fn, hint
 
     def losses(self, batch: dict) -> dict[str, torch.Tensor]:
         conf = self.conf
         image = batch["image"]
-        target, tfn = self._teacher_targets(image)
+        target, tfn, hint = self._teacher_targets(image)
         with _autocast(self.device, conf.precision):
             out = self.net.forward_dense(image)
             descs, tdescs, keypoints, soft = [], [], [], []
@@ -398,6 +435,23 @@ class Trainer:
             desc = heat.detach() * 0
         total = conf.w_heat * heat + conf.w_df * dfl + conf.w_desc * desc
         out_losses = {"total": total, "heat": heat, "df": dfl, "desc": desc}
+        if conf.w_kp > 0:
+            terms = []
+            for b in range(image.shape[0]):
+                t = target[b]
+                rows, cols = nms_cells(t, conf.desc_keypoints, conf.nms_radius)
+                if len(rows):
+                    kt, _ = soft_argmax_at(t, rows, cols, conf.nms_radius)
+                    ks, _ = soft_argmax_at(out.heatmap[b].float(), rows, cols, conf.nms_radius)
+                    terms.append(((ks - kt) ** 2).sum(1).add(1e-8).sqrt().mean())
+            if terms:
+                kp = torch.stack(terms).mean()
+                out_losses["total"] = out_losses["total"] + conf.w_kp * kp
+                out_losses["kp"] = kp
+        if hint is not None:
+            feat = 1 - F.cosine_similarity(self.adapter(out.features.float()), hint.float(), dim=1).mean()
+            out_losses["total"] = out_losses["total"] + conf.w_feat * feat
+            out_losses["feat"] = feat
         if conf.w_desc_nce > 0 and "H" in batch:
             nce = []
             for k in range(0, image.shape[0] - 1, 2):
@@ -426,6 +480,27 @@ class Trainer:
                 out_losses["total"] = out_losses["total"] + conf.w_reproj * rp
                 out_losses["reproj"] = rp
         return out_losses
+
+    @torch.no_grad()
+    def fit_adapter(self, batches: list[dict], max_pixels: int = 400_000) -> float:
+        """Start the feature hint's adapter at the least-squares map from the student's Fn
+        to the teacher's over a few batches (a random 1x1 start would take hundreds of steps
+        to mean anything); returns the mean cosine it reaches there."""
+        S, T = [], []
+        self.net.eval()
+        for batch in batches:
+            _, _, hint = self._teacher_targets(batch["image"])
+            with _autocast(self.device, self.conf.precision):
+                s = self.net.forward_dense(batch["image"]).features
+            S.append(s.float().permute(0, 2, 3, 1).reshape(-1, s.shape[1]))
+            T.append(hint.float().permute(0, 2, 3, 1).reshape(-1, hint.shape[1]))
+        self._train_mode()
+        S, T = torch.cat(S), torch.cat(T)
+        pick = torch.randperm(len(S), generator=torch.Generator().manual_seed(0))[:max_pixels].to(S.device)
+        S, T = S[pick], T[pick]
+        A = torch.linalg.lstsq(S.double(), T.double()).solution.T.float()  # T ~ S A^T
+        self.adapter.weight.data.copy_(A[:, :, None, None])
+        return float(F.cosine_similarity(S @ A.T, T, dim=1).mean())
 
     def _train_mode(self) -> None:
         """Training mode, but frozen modules keep their BatchNorm statistics (eval mode)."""
@@ -480,6 +555,11 @@ class Trainer:
             self.net = self.net.to(memory_format=torch.channels_last)
         log_path, eval_path = self.out / "log.csv", self.out / "eval.csv"
         t_start = time.time()
+        if conf.w_feat > 0 and self.step == 0:
+            rng = np.random.default_rng(conf.seed + 1)
+            bs = [self.train_set.batch(rng, conf.batch_size, conf.crop, self.params) for _ in range(4)]
+            cos = self.fit_adapter([self._to_device(b) for b in bs])
+            tqdm.write(f"Feature hint: the least-squares adapter reaches cosine {cos:.3f} to the teacher's.")
         bar = tqdm(total=conf.steps, initial=self.step, desc="train", unit="step")
         while self.step < conf.steps:
             for g in self.opt.param_groups:

@@ -1,0 +1,77 @@
+"""Castle-P19 swap test: keypoints of one network, descriptors of another (each network's
+SDDH on its own feature map), so the gap between two models can be split into detection and
+description. Validation data only, the protocol of ``evaluate_validation.py``.
+
+    python pipelines/evaluate_swap.py [--weights A.pt] [--resize 1024] [--max-keypoints 2048]
+
+Rows: S = the embedded model (or --weights), T16 / T32 = ALIKED-n16 / -n32 through plloc.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import evaluate_validation as ev  # noqa: E402
+
+import plloc  # noqa: E402
+from plloc.image import resize_max_side, to_float_rgb  # noqa: E402
+from plloc.models.upal import dkd  # noqa: E402
+
+COMBOS = [("S", "S"), ("T16", "T16"), ("T32", "T32"), ("S", "T16"), ("S", "T32"), ("T16", "S"), ("T32", "S")]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--weights", default=None, help="the model S (default: embedded)")
+    ap.add_argument("--resize", type=int, default=1024)
+    ap.add_argument("--max-keypoints", type=int, default=2048)
+    args = ap.parse_args()
+    if not ev.CASTLE.is_dir():
+        sys.exit(f"castle-P19 not found at {ev.CASTLE} (../shared/data/validation).")
+    models = {
+        "S": plloc.load_model(args.weights),
+        "T16": plloc.load_model(ev.SHARED / "teachers" / "aliked-n16.pth"),
+        "T32": plloc.load_model(ev.SHARED / "teachers" / "aliked-n32.pth"),
+    }
+    rec = pycolmap.Reconstruction(str(ev.CASTLE / "sparse_gt"))
+    pairs = ev.castle_pairs(rec, [1, 2, 3, 4])
+    names = sorted({n for _, a, b in pairs for n in (a, b)})
+    feats: dict = {c: {} for c in COMBOS}
+    with torch.inference_mode():
+        for n in names:
+            img = cv2.cvtColor(cv2.imread(str(ev.CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
+            rgb = to_float_rgb(img)
+            h0, w0 = rgb.shape[1:]
+            rgb = resize_max_side(rgb, args.resize)
+            h, w = rgb.shape[1:]
+            scale = np.array([w0 / w, h0 / h], np.float32)  # network pixels -> full-size COLMAP pixels
+            x = rgb[None].contiguous(memory_format=torch.channels_last)
+            dense = {k: m.net.forward_dense(x) for k, m in models.items()}
+            kp = {k: dkd(d.heatmap[0].float(), args.max_keypoints, m.nms_radius)[0]
+                  for (k, d), m in zip(dense.items(), models.values(), strict=True)}  # fmt: skip
+            for kk, dk in COMBOS:
+                d = models[dk].net.descriptor_branch(dense[dk].features[0], kp[kk].float())
+                feats[(kk, dk)][n] = types.SimpleNamespace(
+                    keypoints=(kp[kk].numpy() + 0.5) * scale, descriptors=d.numpy()
+                )
+    print(f"{'kp / desc':<11}{'MNN':>6}{'prec@1':>8}{'AUC@10':>8}{'kp err':>8} | gap 4: prec@1, kp err")
+    for c in COMBOS:
+        s = ev.summarise_castle(ev.castle_metrics(feats[c], rec, pairs))
+        a, g4 = s["all"], s["gap 4"]
+        print(
+            f"{c[0] + ' / ' + c[1]:<11}{a['matches']:>6.0f}{a['prec@1']:>8.3f}{a['auc'][1]:>8.3f}"
+            f"{a['kerr']:>8.3f} | {g4['prec@1']:.3f}, {g4['kerr']:.3f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
