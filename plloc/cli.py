@@ -675,7 +675,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
 
     p = cmd("train", "distil the UPAL network (resumes from <out>/last.pt)")
-    p.add_argument("config", help="JSON training config (see pipelines/train/cpu.json)")
+    p.add_argument(
+        "config", help="JSON training config (examples: pipelines/train/*.json in plloc's source tree)"
+    )
     p.add_argument("--steps", type=int, default=None, help="override the config's total steps")
     p.add_argument("--out", default=None, help="override the config's output folder")
     p.add_argument("--device", default=None, help="override the config's device (auto | cpu | cuda)")

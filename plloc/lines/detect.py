@@ -113,7 +113,7 @@ def _announce_compilation() -> None:
 
     if not numba_cache_is_warm(grow_segments):
         logger.info(
-            "First run: compiling plloc's line detector (numba, about 15 s on 2 cores); "
+            "First run: compiling plloc's line detector (numba, 15-40 s on 2 cores); "
             "the result is cached for later runs."
         )
 
