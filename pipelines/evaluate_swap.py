@@ -55,7 +55,10 @@ def main() -> None:
             h, w = rgb.shape[1:]
             scale = np.array([w0 / w, h0 / h], np.float32)  # network pixels -> full-size COLMAP pixels
             x = rgb[None].contiguous(memory_format=torch.channels_last)
-            dense = {k: m.net.forward_dense(x) for k, m in models.items()}
+            dense = {}
+            for k, m in models.items():
+                with m._autocast():  # the arithmetic the extractor uses (bf16 where the CPU has it)
+                    dense[k] = m.net.forward_dense(x)
             kp = {k: dkd(d.heatmap[0].float(), args.max_keypoints, m.nms_radius)[0]
                   for (k, d), m in zip(dense.items(), models.values(), strict=True)}  # fmt: skip
             for kk, dk in COMBOS:

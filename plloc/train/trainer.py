@@ -281,17 +281,16 @@ class Trainer:
             conf.patch_ratio, conf.scale_std, conf.max_rotation, conf.perspective
         )
 
-        self.desc_teacher = _load_teacher(conf.desc_teacher, self.device)
-        self.heat_teachers = [
-            self.desc_teacher if Path(p) == Path(conf.desc_teacher) else _load_teacher(p, self.device)
-            for p in conf.heat_teachers
-        ]
-        self.feat_teacher = None
-        if conf.w_feat > 0:
-            known = {Path(conf.desc_teacher): self.desc_teacher}
-            known.update(zip(map(Path, conf.heat_teachers), self.heat_teachers, strict=True))
-            feat = Path(conf.feat_teacher)
-            self.feat_teacher = known[feat] if feat in known else _load_teacher(str(feat), self.device)
+        loaded: dict[Path, UPAL] = {}  # a checkpoint named in several roles is loaded once
+
+        def teacher(path: str) -> UPAL:
+            if Path(path) not in loaded:
+                loaded[Path(path)] = _load_teacher(path, self.device)
+            return loaded[Path(path)]
+
+        self.desc_teacher = teacher(conf.desc_teacher)
+        self.heat_teachers = [teacher(p) for p in conf.heat_teachers]
+        self.feat_teacher = teacher(conf.feat_teacher) if conf.w_feat > 0 else None
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
         # the feature hint's adapter (trained with the student, not part of the model)
@@ -389,21 +388,17 @@ class Trainer:
     def _teacher_targets(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Heatmap target, the descriptor teacher's Fn and the feature teacher's Fn (None
         where no loss needs them)."""
+        outs: dict[UPAL, object] = {}  # one forward per teacher, whatever its roles
+
+        def dense(t: UPAL):
+            if t not in outs:
+                outs[t] = t.forward_dense(image)
+            return outs[t]
+
         with _autocast(self.device, self.conf.precision):
-            heats, fn, hint = [], None, None
-            for t in self.heat_teachers:
-                out = t.forward_dense(image)
-                heats.append(out.heatmap.float())
-                if t is self.desc_teacher:
-                    fn = out.features
-                if t is self.feat_teacher:
-                    hint = out.features
-            if fn is None and self.conf.w_desc > 0:  # the descriptor targets need its map
-                fn = self.desc_teacher.forward_dense(image).features
-                if self.feat_teacher is self.desc_teacher:
-                    hint = fn
-            if hint is None and self.feat_teacher is not None:
-                hint = self.feat_teacher.forward_dense(image).features
+            heats = [dense(t).heatmap.float() for t in self.heat_teachers]
+            fn = dense(self.desc_teacher).features if self.conf.w_desc > 0 else None
+            hint = dense(self.feat_teacher).features if self.feat_teacher is not None else None
         return torch.stack(heats).amax(0), fn, hint
 
     def losses(self, batch: dict) -> dict[str, torch.Tensor]:
