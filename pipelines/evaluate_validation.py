@@ -2,7 +2,8 @@
 warps of held-out training images over the full range of rotation, scale and perspective.
 
     python pipelines/evaluate_validation.py [--weights A.pt B.pt ...] [--no-reference]
-        [--resize 1024] [--max-keypoints 2048] [--gaps 1 2 3 4] [--rootsift]
+        [--resize 1024] [--max-keypoints 2048] [--gaps 1 2 3 4] [--nms R] [--temperature T]
+        [--no-castle] [--no-synthetic]
 
 Nothing here is a reported test figure: checkpoints, detection and matching defaults are
 chosen with it, and boat / graf / fountain stay for ``evaluate_features.py`` and the
@@ -19,8 +20,10 @@ baseline); mutual-NN matches of the model at ``--resize`` px, in full-resolution
   keypoints are placed).
 Synthetic: each held-out image of the training config (never trained on) is warped by
 homographies with in-plane rotations 0-180 deg, scales 0.5-2x and random perspective;
-mutual-NN MMA@3 px, homography AUC at 1 / 3 / 5 px (corner error) and the median error of
-the correct matches.
+mutual-NN MMA@3 px, homography AUC at 1 / 3 / 5 px (corner error), the median error of
+the correct matches, and the line repeatability at 3 px with its localization error
+(``plloc.evaluation.line_repeatability``, the protocol of ``evaluate_features.py``): a model
+whose whole network was retrained changes the lines too.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import numpy as np
 import pycolmap
 
 import plloc
-from plloc.evaluation import corner_error, estimate_homography, point_errors, pose_auc
+from plloc.evaluation import corner_error, estimate_homography, line_repeatability, point_errors, pose_auc
 from plloc.geometry import sampson_error, shift_homography
 from plloc.mapping.colmap import fundamental_from_poses, pose_matrix
 from plloc.matching import match_points
@@ -144,11 +147,15 @@ def synthetic_metrics(model, pairs) -> dict:
         err = point_errors(f0.keypoints, f1.keypoints, m, H)
         inside = _visible(f0.keypoints[m[:, 0]], H, f1.image_size) if len(m) else np.zeros(0, bool)
         herr = corner_error(estimate_homography(f0.keypoints, f1.keypoints, m), H, f0.image_size)
+        lrep = line_repeatability(f0.lines, f1.lines, H, f0.image_size, f1.image_size)
         for k in ("all", f"rot {angle}", f"scale {scale:g}"):
-            row = out.setdefault(k, {"mma": [], "herr": [], "kerr": []})
+            row = out.setdefault(k, {"mma": [], "herr": [], "kerr": [], "lrep": [], "lloc": []})
             row["mma"].append(float((err[inside] <= 3).mean()) if inside.any() else 0.0)
             row["herr"].append(herr)
             row["kerr"].extend(err[err <= 3].tolist())
+            row["lrep"].append(lrep["rep@3"])
+            if np.isfinite(lrep["loc_error"]):
+                row["lloc"].append(lrep["loc_error"])
     return out
 
 
@@ -184,12 +191,26 @@ def main() -> None:
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--gaps", type=int, nargs="+", default=[1, 2, 3, 4])
     ap.add_argument("--nms", type=int, default=None, help="DKD NMS radius of the models (not the reference)")
+    ap.add_argument(
+        "--temperature",
+        type=float,
+        default=None,
+        help="DKD soft-argmax temperature of every model, the reference too (extraction: 0.1)",
+    )
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-castle", action="store_true")
     args = ap.parse_args()
     if not CASTLE.is_dir():
         sys.exit(f"castle-P19 not found at {CASTLE} (../shared/data/validation).")
 
+    if args.temperature is not None:
+        if not args.temperature > 0:
+            sys.exit(f"--temperature must be > 0, got {args.temperature}.")
+        import functools
+
+        from plloc import extractor
+
+        extractor.dkd = functools.partial(extractor.dkd, temperature=args.temperature)
     models = {w: (None if w == "embedded" else w) for w in args.weights}
     if not args.no_reference:
         models["ALIKED-n16"] = args.reference
@@ -220,13 +241,15 @@ def main() -> None:
                 )
         if syn:
             res = synthetic_metrics(model, syn)
-            print(f"  synth  {'':<10}{'MMA@3':>7}{'kp err':>8} | H AUC@1/3/5")
+            print(f"  synth  {'':<10}{'MMA@3':>7}{'kp err':>8} | H AUC@1/3/5         | line rep@3  loc")
             for k, r in res.items():
                 auc = pose_auc(r["herr"], [1, 3, 5])
                 kerr = float(np.median(r["kerr"])) if r["kerr"] else float("nan")
+                lloc = float(np.mean(r["lloc"])) if r["lloc"] else float("nan")
                 print(
                     f"  synth  {k:<10}{np.mean(r['mma']):>7.3f}{kerr:>8.3f} | "
                     + " / ".join(f"{x:.3f}" for x in auc)
+                    + f" | {np.mean(r['lrep']):>10.3f}{lloc:>5.2f}"
                 )
         print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
 

@@ -215,8 +215,15 @@ def test_training_only_the_score_head(tiny_setup, tmp_path):
 def test_feature_hint(tiny_setup, tmp_path):
     """``w_feat``: the adapter starts at the least-squares fit (the student as its own
     teacher: the identity, cosine 1), the term is logged, the adapter is resumed from the
-    checkpoint but never exported, and the option needs a teacher."""
-    Trainer(TrainConfig.from_file(tiny_setup)).train()
+    checkpoint but never exported, and the option needs a teacher; a run without it has
+    no adapter at all."""
+    plain = Trainer(TrainConfig.from_file(tiny_setup))
+    plain.train()
+    assert plain.adapter is None
+    assert (
+        "adapter"
+        not in torch.load(tiny_setup.parent / "run" / "out" / "last.pt", weights_only=True)["train_state"]
+    )
     raw = json.loads(tiny_setup.read_text())
     raw.update({"init": "run/out/last.pt", "feat_teacher": "run/out/last.pt", "w_feat": 5.0})
     raw.update({"out": "run/feat", "steps": 2, "desc_keypoints": 64})

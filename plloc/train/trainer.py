@@ -294,15 +294,17 @@ class Trainer:
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
         # the feature hint's adapter (trained with the student, not part of the model)
-        self.adapter = torch.nn.Conv2d(128, 128, 1, bias=False).to(self.device)
-        torch.nn.init.eye_(self.adapter.weight.data[:, :, 0, 0])
+        self.adapter = None
+        if conf.w_feat > 0:
+            self.adapter = torch.nn.Conv2d(128, 128, 1, bias=False).to(self.device)
+            torch.nn.init.eye_(self.adapter.weight.data[:, :, 0, 0])
         self.frozen = [
             m for n, m in self.net.named_children() if conf.trainable is not None and n not in conf.trainable
         ]
         for m in self.frozen:
             m.requires_grad_(False)
         params = [p for p in self.net.parameters() if p.requires_grad]
-        if conf.w_feat > 0:
+        if self.adapter is not None:
             params += list(self.adapter.parameters())
         self.opt = torch.optim.Adam(params, lr=conf.lr, weight_decay=conf.weight_decay)
         self.step = 0
@@ -328,7 +330,7 @@ class Trainer:
                 "step": self.step,
                 "rng": json.dumps(self.rng.bit_generator.state),
                 "torch_rng": torch.get_rng_state(),
-                "adapter": self.adapter.state_dict(),
+                **({"adapter": self.adapter.state_dict()} if self.adapter is not None else {}),
             },
         }
 
@@ -348,7 +350,7 @@ class Trainer:
         self._check_resume(last, ckpt.get("config", {}))
         self.net.load_state_dict(ckpt["model"])
         st = ckpt["train_state"]
-        if "adapter" in st:
+        if self.adapter is not None and "adapter" in st:
             self.adapter.load_state_dict(st["adapter"])
         self.opt.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
