@@ -486,8 +486,8 @@ class Trainer:
         S, T = [], []
         self.net.eval()
         for batch in batches:
-            _, _, hint = self._teacher_targets(batch["image"])
-            with _autocast(self.device, self.conf.precision):
+            with _autocast(self.device, self.conf.precision):  # as _teacher_targets, the hint teacher only
+                hint = self.feat_teacher.forward_dense(batch["image"]).features
                 s = self.net.forward_dense(batch["image"]).features
             S.append(s.float().permute(0, 2, 3, 1).reshape(-1, s.shape[1]))
             T.append(hint.float().permute(0, 2, 3, 1).reshape(-1, hint.shape[1]))
