@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import evaluate_validation as ev  # noqa: E402
 
 import plloc  # noqa: E402
-from plloc.image import resize_max_side, to_float_rgb  # noqa: E402
+from plloc.image import to_float_rgb  # noqa: E402
 from plloc.models.upal import dkd  # noqa: E402
 
 COMBOS = [("S", "S"), ("T16", "T16"), ("T32", "T32"), ("S", "T16"), ("S", "T32"), ("T16", "S"), ("T32", "S")]
@@ -49,12 +49,10 @@ def main() -> None:
     with torch.inference_mode():
         for n in names:
             img = cv2.cvtColor(cv2.imread(str(ev.CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
-            rgb = to_float_rgb(img)
-            h0, w0 = rgb.shape[1:]
-            rgb = resize_max_side(rgb, args.resize)
-            h, w = rgb.shape[1:]
-            scale = np.array([w0 / w, h0 / h], np.float32)  # network pixels -> full-size COLMAP pixels
-            x = rgb[None].contiguous(memory_format=torch.channels_last)
+            # the extractor's own input (resize, device, memory format); scale: network pixels ->
+            # full-size pixels (all three models run on the same device)
+            _, x, scale = models["S"]._network_input(to_float_rgb(img), args.resize)
+            scale = np.array(scale, np.float32)
             dense = {}
             for k, m in models.items():
                 with m._autocast():  # the arithmetic the extractor uses (bf16 where the CPU has it)

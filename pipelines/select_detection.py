@@ -42,7 +42,11 @@ def make_pairs(conf: TrainConfig, warps: int, size: int, seed: int = 7) -> list[
     if not hold:
         raise SystemExit(f"The config's holdout {conf.holdout} selects no image.")
     rng = np.random.default_rng(seed)
-    params = HomographyParams(patch_ratio=0.8, scale_std=0.15, max_rotation=0.5, perspective=0.25)
+    # "source": the image-shaped patches of the figures quoted in the model card (an anisotropic
+    # but exact homography onto the square crop)
+    params = HomographyParams(
+        patch_ratio=0.8, scale_std=0.15, max_rotation=0.5, perspective=0.25, aspect="source"
+    )
     pairs = []
     for name in hold:
         img = cv2.cvtColor(cv2.imread(str(names[name])), cv2.COLOR_BGR2RGB)

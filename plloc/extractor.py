@@ -203,6 +203,18 @@ class Extractor:
             return contextlib.nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
+    def _network_input(self, rgb: torch.Tensor, resize: int | None):
+        """(rgb resized to ``resize`` px on its long side, the network's input batch on the
+        device in its memory format, the (sx, sy) scale from network pixels to input pixels)."""
+        _, h0, w0 = rgb.shape
+        if resize is not None and max(h0, w0) != resize:
+            rgb = resize_max_side(rgb, resize)
+        _, h, w = rgb.shape
+        x = rgb[None].to(self.device)
+        if self.device.type == "cpu":
+            x = x.contiguous(memory_format=torch.channels_last)
+        return rgb, x, (w0 / w, h0 / h)
+
     @torch.inference_mode()
     def extract(
         self,
@@ -238,14 +250,8 @@ class Extractor:
         if resize is None and max(h0, w0) > c.max_side:
             warnings.warn(f"Image of {w0}x{h0} px is resized to {c.max_side} px (max_side).", stacklevel=2)
             resize = c.max_side
-        if resize is not None and max(h0, w0) != resize:
-            rgb = resize_max_side(rgb, resize)
+        rgb, x, (sx, sy) = self._network_input(rgb, resize)
         _, h, w = rgb.shape
-        sx, sy = w0 / w, h0 / h
-
-        x = rgb[None].to(self.device)
-        if self.device.type == "cpu":
-            x = x.contiguous(memory_format=torch.channels_last)
         clock("image")
         with self._autocast():
             dense = self.net.forward_dense(x)

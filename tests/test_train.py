@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import plloc
 from plloc.models.upal import UPAL, nms_cells, soft_argmax_at
@@ -16,6 +17,7 @@ from plloc.train.pseudo_gt import PseudoGTConfig, homographic_df, segment_distan
 from plloc.train.trainer import (
     TrainConfig,
     Trainer,
+    descriptor_loss,
     df_loss,
     export_weights,
     info_nce,
@@ -59,6 +61,37 @@ def test_quads_stay_inside_and_samples_scale_the_df():
     assert np.allclose(d[5:-5, 5:-5], 2.0 * 99 / 179, atol=0.01)
 
 
+def test_crop_patches_keep_the_crop_aspect():
+    """A square crop is cut from a square patch (no anisotropic stretch); "source" keeps
+    the old squeeze of the image-shaped patch; image-shaped outputs (the pseudo-GT's
+    homographic adaptation) are the same either way."""
+    from plloc.train.homography import random_homography
+
+    def stretch(H):  # ratio of the singular values of the affine part (1: isotropic)
+        s = np.linalg.svd(H[:2, :2] / H[2, 2], compute_uv=False)
+        return s[0] / s[1]
+
+    flat = dict(patch_ratio=0.8, scale_std=0.0, max_rotation=0.0, perspective=0.0)
+    for aspect, ratio in (("output", 1.0), ("source", 2.0)):
+        for seed in range(5):
+            H = random_homography(
+                np.random.default_rng(seed), (100, 200), (64, 64), HomographyParams(**flat, aspect=aspect)
+            )
+            assert stretch(H) == pytest.approx(ratio, rel=1e-6)
+    full = HomographyParams(patch_ratio=0.8, max_rotation=0.5, perspective=0.2)
+    for seed in range(5):
+        a = random_homography(np.random.default_rng(seed), (100, 200), (200, 100), full)
+        b = random_homography(
+            np.random.default_rng(seed),
+            (100, 200),
+            (200, 100),
+            HomographyParams(patch_ratio=0.8, max_rotation=0.5, perspective=0.2, aspect="source"),
+        )
+        assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="aspect"):
+        HomographyParams(aspect="square")
+
+
 def test_losses():
     pred = torch.full((1, 1, 4, 4), 0.5)
     t = torch.zeros_like(pred)
@@ -67,6 +100,10 @@ def test_losses():
     assert float(weighted_bce(pred, t, 200.0)) == pytest.approx(
         (200 * np.log(2) + 15 * np.log(2)) / 16, rel=1e-4
     )
+    d = F.normalize(torch.tensor([[1.0, 0.0], [1.0, 1.0]]), dim=1)
+    t = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    assert float(descriptor_loss(d, t, "cos")) == pytest.approx((0 + 1 - 0.5**0.5) / 2, rel=1e-5)
+    assert float(descriptor_loss(d, t, "l1")) == pytest.approx((0 + 1.0) / 2, rel=1e-5)
     gt = torch.full((1, 1, 4, 4), 5.0)
     gt[..., 1, 1] = 1.0
     valid = torch.ones_like(gt, dtype=torch.bool)
@@ -130,6 +167,18 @@ def test_tiny_training_run_resumes_and_exports(tiny_setup, tmp_path):
     trainer.train()
     assert trainer.step == 3
     assert any(not torch.equal(before[k], v) for k, v in trainer.net.state_dict().items())
+    # a checkpoint of an older plloc (no crop_aspect) was trained on "source" crops: it
+    # resumes as such and is refused under today's default; an unknown value is refused
+    ckpt = torch.load(out / "last.pt", weights_only=True)
+    del ckpt["config"]["train"]["crop_aspect"]
+    torch.save(ckpt, out / "last.pt")
+    with pytest.raises(ValueError, match="crop_aspect"):
+        Trainer(TrainConfig.from_file(tiny_setup, steps=3))
+    assert Trainer(TrainConfig.from_file(tiny_setup, steps=3, crop_aspect="source")).step == 3
+    with pytest.raises(ValueError, match="crop_aspect must be one of"):
+        Trainer(TrainConfig.from_file(tiny_setup, steps=3, crop_aspect="square"))
+    with pytest.raises(ValueError, match="desc_loss must be one of"):
+        Trainer(TrainConfig.from_file(tiny_setup, steps=3, desc_loss="l2"))
     # export -> fp16 weights + checksum, loadable as a model with a DF head
     w = export_weights(out / "last.pt", tmp_path / "weights" / "plloc_upal.pt")
     assert w.stat().st_size < 2.5e6

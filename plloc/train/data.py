@@ -56,7 +56,7 @@ def warp_sample(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One crop: (image S x S x 3 float, df S x S, valid S x S, H source->crop)."""
     h, w = img.shape[:2]
-    H = quad_to_rect(sample_quad(rng, (h, w), params), (size, size))
+    H = quad_to_rect(sample_quad(rng, (h, w), params, (size, size)), (size, size))
     warped = cv2.warpPerspective(img, H, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     valid_src = np.isfinite(df).astype(np.uint8)
     dfw = cv2.warpPerspective(np.nan_to_num(df, nan=5.0), H, (size, size), flags=cv2.INTER_LINEAR)

@@ -24,6 +24,11 @@ class HomographyParams:
     full_rotation_prob: probability of drawing the rotation uniformly in [-pi, pi]
         instead (upside-down and 90 deg views).
     perspective: corner displacement amplitude as a fraction of the patch side.
+    aspect: "output": the patch has the aspect ratio of the image it is warped onto, so
+        the homography does not stretch one axis more than the other (a square patch for
+        a square crop); "source": the patch has the source image's aspect ratio whatever
+        the output's (plloc's first training runs: a 481 x 321 image's patch was squeezed
+        onto a square crop, 1.5x more magnified vertically than horizontally).
     """
 
     patch_ratio: float = 0.85
@@ -32,13 +37,27 @@ class HomographyParams:
     perspective: float = 0.2
     scale_range: tuple[float, float] | None = None
     full_rotation_prob: float = 0.0
+    aspect: str = "output"
+
+    def __post_init__(self):
+        if self.aspect not in ("output", "source"):
+            raise ValueError(f"aspect must be 'output' or 'source', not {self.aspect!r}.")
 
 
 def sample_quad(
-    rng: np.random.Generator, src_hw: tuple[int, int], params: HomographyParams, tries: int = 50
+    rng: np.random.Generator,
+    src_hw: tuple[int, int],
+    params: HomographyParams,
+    out_wh: tuple[int, int] | None = None,
+    tries: int = 50,
 ) -> np.ndarray:
-    """A random quadrilateral (4 x 2, x y, clockwise from top-left) inside the source image."""
+    """A random quadrilateral (4 x 2, x y, clockwise from top-left) inside the source image,
+    to be warped onto an image of size ``out_wh`` (w, h; None: the source's size). Its
+    longer side is ``patch_ratio * scale`` times the source's shorter side (before the
+    perspective jitter); its aspect ratio follows ``params.aspect``."""
     h, w = src_hw
+    ow, oh = (w, h) if out_wh is None or params.aspect == "source" else out_wh
+    dims = np.array([ow, oh]) / max(ow, oh) * min(w, h)
     best = None
     for i in range(tries):
         shrink = 0.9**i  # fall back to smaller, milder quads when the draw leaves the image
@@ -54,7 +73,7 @@ def sample_quad(
         amp = np.pi if full else params.max_rotation
         ang = rng.uniform(-amp, amp) * shrink
         rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
-        pts = unit @ rot.T * scale * np.array([w, h]) / max(w, h) * min(w, h)
+        pts = unit @ rot.T * scale * dims
         # translate to a random position keeping the quad inside [0, w-1] x [0, h-1]
         lo = -pts.min(axis=0)
         hi = np.array([w - 1, h - 1]) - pts.max(axis=0)
@@ -75,7 +94,7 @@ def quad_to_rect(quad: np.ndarray, out_wh: tuple[int, int]) -> np.ndarray:
 def random_homography(
     rng: np.random.Generator, src_hw: tuple[int, int], out_wh: tuple[int, int], params: HomographyParams
 ) -> np.ndarray:
-    return quad_to_rect(sample_quad(rng, src_hw, params), out_wh)
+    return quad_to_rect(sample_quad(rng, src_hw, params, out_wh), out_wh)
 
 
 def local_scale(H: np.ndarray, pts: np.ndarray) -> np.ndarray:

@@ -6,7 +6,8 @@ Losses (upal-spec section A):
 * distance field: L1 between D_n = -log(D/r + 1e-6) of prediction and pseudo-GT on the
   pixels where the pseudo-GT D < r (GT distances are floored at ``df_min`` px);
 * descriptors: L1 (summed over the 128 dims, mean over points) against the descriptor
-  teacher's SDDH descriptors at the student's top-k keypoints (detached).
+  teacher's SDDH descriptors at the student's top-k keypoints (detached); ``desc_loss``
+  "cos" uses 1 - cosine similarity instead (beyond the paper).
 
 Beyond the paper (off unless their weights are set): a cross-view InfoNCE term on the
 descriptors (``w_desc_nce``) and ALIKED's keypoint reprojection term (``w_reproj``: the
@@ -41,7 +42,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..config import config_from_dict
+from ..config import check_choice, config_from_dict
 from ..evaluation import point_errors
 from ..io import digest
 from ..matching import match_points
@@ -84,6 +85,9 @@ class TrainConfig:
     w_heat: float = 1.0
     w_df: float = 1.0
     w_desc: float = 2.0
+    # "l1": L1 summed over the 128 dims (the paper's); "cos": 1 - cosine similarity (what
+    # matching compares), beyond the paper
+    desc_loss: str = "l1"
     # cross-view contrastive loss (beyond the paper): batches of warp pairs, InfoNCE
     # between the student's descriptors at its keypoints and at their GT projections
     w_desc_nce: float = 0.0
@@ -105,6 +109,10 @@ class TrainConfig:
     patch_ratio: float = 0.8
     scale_std: float = 0.15
     scale_range: list[float] | None = None  # log-uniform scale factor instead of scale_std
+    # "output": square source patches for the square crops (no anisotropic stretch);
+    # "source": patches with the training image's aspect ratio squeezed onto the square crop
+    # (every run up to cpu_v9_kp_scale.json; a checkpoint without this key was trained so)
+    crop_aspect: str = "output"
     eval_every: int = 100
     ckpt_every: int = 50
     keep_every: int = 0  # also keep a copy of the weights every this many steps (selection)
@@ -168,6 +176,14 @@ def lr_at(step: int, conf: TrainConfig) -> float:
 
 def weighted_bce(pred: torch.Tensor, target: torch.Tensor, lam: float, eps: float = 1e-6) -> torch.Tensor:
     return (-lam * target * torch.log(pred + eps) - (1 - target) * torch.log(1 - pred + eps)).mean()
+
+
+def descriptor_loss(d: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
+    """N x 128 student descriptors against the teacher's: "l1" summed over the dims, "cos"
+    1 - cosine similarity; mean over the points."""
+    if kind == "cos":
+        return (1 - F.cosine_similarity(d, target, dim=1)).mean()
+    return (d - target).abs().sum(1).mean()
 
 
 def df_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, df_min: float) -> torch.Tensor:
@@ -249,6 +265,8 @@ class Trainer:
 
         self.conf = conf
         _check_trainable(conf.trainable)  # before the pseudo-GT and teachers: a bad config fails at once
+        check_choice(conf.crop_aspect, ("output", "source"), "crop_aspect")
+        check_choice(conf.desc_loss, ("l1", "cos"), "desc_loss")
         if conf.w_feat > 0 and conf.feat_teacher is None:
             raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
         if conf.threads:
@@ -275,10 +293,11 @@ class Trainer:
             conf.perspective,
             scale_range=None if conf.scale_range is None else tuple(conf.scale_range),
             full_rotation_prob=conf.full_rotation_prob,
+            aspect=conf.crop_aspect,
         )
         # the trainer's held-out check keeps the mild warps of the first runs (comparable curves)
         self.eval_params = HomographyParams(
-            conf.patch_ratio, conf.scale_std, conf.max_rotation, conf.perspective
+            conf.patch_ratio, conf.scale_std, conf.max_rotation, conf.perspective, aspect="source"
         )
 
         loaded: dict[Path, UPAL] = {}  # a checkpoint named in several roles is loaded once
@@ -361,7 +380,8 @@ class Trainer:
     def _check_resume(self, last: Path, stored: dict) -> None:
         """Refuse to continue a run that was started with other options or inputs."""
         free = {"steps", "device", "threads", "eval_every", "ckpt_every", "keep_every", "out", "precision"}
-        defaults = asdict(TrainConfig())
+        # options a checkpoint may lack: what the runs before the option existed did
+        defaults = {**asdict(TrainConfig()), "crop_aspect": "source"}
         old, new = stored.get("train", {}), asdict(self.conf)
         diff = sorted(k for k in new if k not in free and old.get(k, defaults.get(k)) != new[k])
         old_inputs = stored.get("inputs")
@@ -427,7 +447,7 @@ class Trainer:
         dfl = df_loss(out.distance_field.float(), batch["df"], batch["df_valid"], conf.df_min)
         if tdescs:
             d, td = torch.cat(descs).float(), torch.cat(tdescs).float()
-            desc = (d - td).abs().sum(1).mean() if len(d) else heat * 0
+            desc = descriptor_loss(d, td, conf.desc_loss) if len(d) else heat * 0
         else:
             desc = heat.detach() * 0
         total = conf.w_heat * heat + conf.w_df * dfl + conf.w_desc * desc
