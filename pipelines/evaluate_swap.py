@@ -49,8 +49,8 @@ def main() -> None:
     with torch.inference_mode():
         for n in names:
             img = cv2.cvtColor(cv2.imread(str(ev.CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
-            # the extractor's own input (resize, device, memory format); scale: network pixels ->
-            # full-size pixels (all three models run on the same device)
+            # the extractor's own input (resize, memory format); scale: network pixels -> full-size
+            # pixels (a CPU script: the keypoints are read back with .numpy())
             _, x, scale = models["S"]._network_input(to_float_rgb(img), args.resize)
             scale = np.array(scale, np.float32)
             dense = {}

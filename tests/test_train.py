@@ -63,8 +63,9 @@ def test_quads_stay_inside_and_samples_scale_the_df():
 
 def test_crop_patches_keep_the_crop_aspect():
     """A square crop is cut from a square patch (no anisotropic stretch); "source" keeps
-    the old squeeze of the image-shaped patch; image-shaped outputs (the pseudo-GT's
-    homographic adaptation) are the same either way."""
+    the old squeeze of the image-shaped patch, to the bit (a quad drawn by the code before
+    the option); image-shaped outputs (the pseudo-GT's homographic adaptation) are the same
+    either way."""
     from plloc.train.homography import random_homography
 
     def stretch(H):  # ratio of the singular values of the affine part (1: isotropic)
@@ -72,22 +73,24 @@ def test_crop_patches_keep_the_crop_aspect():
         return s[0] / s[1]
 
     flat = dict(patch_ratio=0.8, scale_std=0.0, max_rotation=0.0, perspective=0.0)
+    img, df = np.zeros((100, 200, 3), np.uint8), np.full((100, 200), 2.0, np.float32)
     for aspect, ratio in (("output", 1.0), ("source", 2.0)):
+        params = HomographyParams(**flat, aspect=aspect)
         for seed in range(5):
-            H = random_homography(
-                np.random.default_rng(seed), (100, 200), (64, 64), HomographyParams(**flat, aspect=aspect)
-            )
+            H = random_homography(np.random.default_rng(seed), (100, 200), (64, 64), params)
             assert stretch(H) == pytest.approx(ratio, rel=1e-6)
-    full = HomographyParams(patch_ratio=0.8, max_rotation=0.5, perspective=0.2)
-    for seed in range(5):
-        a = random_homography(np.random.default_rng(seed), (100, 200), (200, 100), full)
-        b = random_homography(
-            np.random.default_rng(seed),
-            (100, 200),
-            (200, 100),
-            HomographyParams(patch_ratio=0.8, max_rotation=0.5, perspective=0.2, aspect="source"),
-        )
-        assert np.array_equal(a, b)
+            # the training samples pass their crop size on
+            H = warp_sample(img, df, np.random.default_rng(seed), 64, params, augment=False)[3]
+            assert stretch(H) == pytest.approx(ratio, rel=1e-6)
+    p = dict(
+        patch_ratio=0.8, max_rotation=0.8, perspective=0.2, scale_range=(0.5, 1.25), full_rotation_prob=0.25
+    )
+    old = [[44.78159771641293, 96.62430744331814], [294.7165839705595, 17.10164453935154],
+           [363.9429543943155, 213.38693126227832], [94.72615670866583, 270.0020556995891]]  # fmt: skip
+    q = sample_quad(np.random.default_rng(7), (321, 481), HomographyParams(**p, aspect="source"), (256, 256))
+    assert q.tolist() == old
+    q = sample_quad(np.random.default_rng(7), (321, 481), HomographyParams(**p), (481, 321))
+    assert q.tolist() == old
     with pytest.raises(ValueError, match="aspect"):
         HomographyParams(aspect="square")
 
@@ -172,9 +175,10 @@ def test_tiny_training_run_resumes_and_exports(tiny_setup, tmp_path):
     ckpt = torch.load(out / "last.pt", weights_only=True)
     del ckpt["config"]["train"]["crop_aspect"]
     torch.save(ckpt, out / "last.pt")
-    with pytest.raises(ValueError, match="crop_aspect"):
+    with pytest.raises(ValueError, match='add "crop_aspect": "source"'):
         Trainer(TrainConfig.from_file(tiny_setup, steps=3))
-    assert Trainer(TrainConfig.from_file(tiny_setup, steps=3, crop_aspect="source")).step == 3
+    resumed = Trainer(TrainConfig.from_file(tiny_setup, steps=3, crop_aspect="source"))
+    assert resumed.step == 3 and resumed.params.aspect == "source"
     with pytest.raises(ValueError, match="crop_aspect must be one of"):
         Trainer(TrainConfig.from_file(tiny_setup, steps=3, crop_aspect="square"))
     with pytest.raises(ValueError, match="desc_loss must be one of"):
@@ -188,6 +192,17 @@ def test_tiny_training_run_resumes_and_exports(tiny_setup, tmp_path):
     assert model.has_distance_field
     feats = model.extract(sample_image(96, 64))
     assert feats.distance_field.shape == (64, 96)
+
+
+def test_descriptor_loss_option_reaches_the_trainer(tiny_setup):
+    """``desc_loss`` picks the descriptor term the trainer computes, on the same batch."""
+    values = {}
+    for kind in ("l1", "cos"):
+        trainer = Trainer(TrainConfig.from_file(tiny_setup, desc_loss=kind, out=f"run/{kind}"))
+        batch = trainer.train_set.batch(np.random.default_rng(0), 2, 64, trainer.params)
+        values[kind] = float(trainer.losses(batch)["desc"])
+    assert 0 < values["cos"] <= 2  # 1 - cosine of two random networks' descriptors
+    assert values["l1"] > 2 * values["cos"]  # L1 summed over 128 dims of unit vectors
 
 
 def test_paired_batches_and_finetune_stage(tiny_setup, tmp_path):

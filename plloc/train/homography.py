@@ -53,11 +53,11 @@ def sample_quad(
 ) -> np.ndarray:
     """A random quadrilateral (4 x 2, x y, clockwise from top-left) inside the source image,
     to be warped onto an image of size ``out_wh`` (w, h; None: the source's size). Its
-    longer side is ``patch_ratio * scale`` times the source's shorter side (before the
-    perspective jitter); its aspect ratio follows ``params.aspect``."""
+    aspect ratio follows ``params.aspect`` ("source" ignores ``out_wh``); its longer side is
+    ``patch_ratio * scale`` times the source's shorter side before the perspective jitter,
+    shrunk by 0.9 per retry when the draw does not fit in the image (the rotation too)."""
     h, w = src_hw
     ow, oh = (w, h) if out_wh is None or params.aspect == "source" else out_wh
-    dims = np.array([ow, oh]) / max(ow, oh) * min(w, h)
     best = None
     for i in range(tries):
         shrink = 0.9**i  # fall back to smaller, milder quads when the draw leaves the image
@@ -73,7 +73,8 @@ def sample_quad(
         amp = np.pi if full else params.max_rotation
         ang = rng.uniform(-amp, amp) * shrink
         rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
-        pts = unit @ rot.T * scale * dims
+        # (this order of operations gives the quads of the runs before ``aspect`` to the bit)
+        pts = unit @ rot.T * scale * np.array([ow, oh]) / max(ow, oh) * min(w, h)
         # translate to a random position keeping the quad inside [0, w-1] x [0, h-1]
         lo = -pts.min(axis=0)
         hi = np.array([w - 1, h - 1]) - pts.max(axis=0)

@@ -390,9 +390,14 @@ class Trainer:
         else:
             diff += sorted(k for k, v in self.inputs.items() if old_inputs.get(k) != v)
         if diff:
+            hint = ""
+            if "crop_aspect" in diff and "crop_aspect" not in old:
+                hint = (
+                    ' (a run started before crop_aspect existed: add "crop_aspect": "source" to continue it)'
+                )
             raise ValueError(
                 f"{last} belongs to a run started with other options or inputs "
-                f"(differs in {', '.join(diff)}); choose another --out, or delete the run folder to "
+                f"(differs in {', '.join(diff)}){hint}; choose another --out, or delete the run folder to "
                 "start over."
             )
 
