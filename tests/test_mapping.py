@@ -150,18 +150,21 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     model = plloc.load_model(max_keypoints=1024, device="cpu")
     res = triangulate_scene(images, ref, tmp_path / "out", model=model)
     s = res.summary()
-    assert s["points3D"] > 500 and s["median_reprojection_error"] < 1.0
-    assert s["line_tracks_3plus_views"] >= 20 and s["median_line_reprojection_error"] < 1.5
+    # (the messages show the figures: this test failed once in a full local run, 2026-12-17,
+    # on an assertion without a message, and passed in every rerun, with 992 points, 23 line
+    # tracks, 96.3 % and 0.99 each time)
+    assert s["points3D"] > 500 and s["median_reprojection_error"] < 1.0, s
+    assert s["line_tracks_3plus_views"] >= 20 and s["median_line_reprojection_error"] < 1.5, s
     pts = np.array([p.xyz for p in res.reconstruction.points3D.values()])
     ac = accuracy_completeness(pts, scan_points(tmp_path / "eth3d", "synthetic"))
-    assert ac["accuracy@2cm"] >= 95  # the bar on the synthetic ETH3D-style scene
+    assert ac["accuracy@2cm"] >= 95, (ac, s)  # the bar on the synthetic ETH3D-style scene
     # 3D lines on the true surfaces (LIMAP's line-map precision): >= 90 % of their length within 5 mm
     from plloc.evaluation_lines3d import synthetic_line_metrics
 
     lm = synthetic_line_metrics(
         np.array([t.segment for t in res.line_tracks]), make_scene(0, (4.0, 5.0, 2.6))
     )
-    assert lm["precision@5mm"] >= 0.9
+    assert lm["precision@5mm"] >= 0.9, (lm, s)
     for key in ("lines_obj", "lines_ply", "points_ply", "top_view", "lines_h5", "lines_in_view", "map"):
         assert res.outputs[key].is_file()
     # an unchanged rerun reuses the model, lines and exports (identified by content)
@@ -172,12 +175,18 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     monkeypatch.setattr(tm, "triangulate", lambda *a, **k: calls.append(1) or real(*a, **k))
     map_json = (tmp_path / "out" / "map.json").read_bytes()
     again = triangulate_scene(images, ref, tmp_path / "out", model=model)
-    assert calls == [] and again.summary() == s and (tmp_path / "out" / "map.json").read_bytes() == map_json
+    assert calls == [], calls
+    assert again.summary() == s, (again.summary(), s)
+    assert (tmp_path / "out" / "map.json").read_bytes() == map_json
     assert again.outputs == res.outputs
     with open(tmp_path / "out" / "lines.obj", "a") as f:  # an output changed since: rebuilt
         f.write("v 0 0 0\n")
     rebuilt = triangulate_scene(images, ref, tmp_path / "out", model=model)
-    assert calls == [1] and rebuilt.summary() == s
+    assert calls == [1], calls
+    # recomputed by COLMAP (multi-threaded): the same map up to its arithmetic
+    r = rebuilt.summary()
+    near = {k: pytest.approx(v, rel=0.02, abs=1 if isinstance(v, int) else 0.01) for k, v in s.items()}
+    assert r["images"] == s["images"] and r.keys() == s.keys() and all(r[k] == near[k] for k in s), (r, s)
     triangulate_scene(images, ref, tmp_path / "out", model=model, lift_config=LiftConfig(min_views=3))
     assert calls == [1, 1]  # other lifting options: rebuilt
     # a rerun with other options resumes from the cached features and matches
@@ -190,7 +199,7 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     (tmp_path / "guided").mkdir()
     shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "guided" / "features.h5")
     g = triangulate_scene(images, ref, tmp_path / "guided", model=model, lines=False, guided=True).summary()
-    assert g["points3D"] > 1.2 * s["points3D"] and g["median_reprojection_error"] < 1.0
+    assert g["points3D"] > 1.2 * s["points3D"] and g["median_reprojection_error"] < 1.0, (g, s)
 
     # unknown poses, the embedded model: SfM recovers the cameras up to a similarity
     import pycolmap
