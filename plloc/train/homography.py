@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..config import check_choice
+
 
 @dataclass(frozen=True)
 class HomographyParams:
@@ -40,8 +42,7 @@ class HomographyParams:
     aspect: str = "output"
 
     def __post_init__(self):
-        if self.aspect not in ("output", "source"):
-            raise ValueError(f"aspect must be 'output' or 'source', not {self.aspect!r}.")
+        check_choice(self.aspect, ("output", "source"), "aspect")
 
 
 def sample_quad(

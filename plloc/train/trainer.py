@@ -244,6 +244,10 @@ def _save(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
+# options a checkpoint may lack, with what the runs before the option existed did
+_BEFORE_OPTION = {"crop_aspect": "source"}
+
+
 def _check_trainable(names) -> None:
     modules = [n for n, _ in UPAL().named_children()]
     if names is not None and (
@@ -380,8 +384,7 @@ class Trainer:
     def _check_resume(self, last: Path, stored: dict) -> None:
         """Refuse to continue a run that was started with other options or inputs."""
         free = {"steps", "device", "threads", "eval_every", "ckpt_every", "keep_every", "out", "precision"}
-        # options a checkpoint may lack: what the runs before the option existed did
-        defaults = {**asdict(TrainConfig()), "crop_aspect": "source"}
+        defaults = {**asdict(TrainConfig()), **_BEFORE_OPTION}
         old, new = stored.get("train", {}), asdict(self.conf)
         diff = sorted(k for k in new if k not in free and old.get(k, defaults.get(k)) != new[k])
         old_inputs = stored.get("inputs")
@@ -390,11 +393,11 @@ class Trainer:
         else:
             diff += sorted(k for k, v in self.inputs.items() if old_inputs.get(k) != v)
         if diff:
-            hint = ""
-            if "crop_aspect" in diff and "crop_aspect" not in old:
-                hint = (
-                    ' (a run started before crop_aspect existed: add "crop_aspect": "source" to continue it)'
-                )
+            hint = "".join(
+                f' (a run started before {k} existed: add "{k}": {json.dumps(v)} to continue it)'
+                for k, v in _BEFORE_OPTION.items()
+                if k in diff and k not in old
+            )
             raise ValueError(
                 f"{last} belongs to a run started with other options or inputs "
                 f"(differs in {', '.join(diff)}){hint}; choose another --out, or delete the run folder to "
