@@ -163,6 +163,30 @@ def partial_path(output: Path) -> Path:
 
 
 @contextmanager
+def output_lock(output: str | Path) -> Iterator[None]:
+    """Hold an exclusive lock on building ``output`` (``<output>.lock``, an advisory flock):
+    a second process building the same file waits until the first is done, then finds its
+    result, instead of both resuming the same partial file. No-op where flock is missing."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        yield
+        return
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    with open(output.with_name(output.name + ".lock"), "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            logger.warning("Waiting for another process that is writing %s ...", output)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+@contextmanager
 def stage_file(
     output: str | Path, identity: dict, what: str, overwrite: bool = False, flag: str = "--overwrite", **extra
 ) -> Iterator[h5py.File]:
@@ -172,9 +196,17 @@ def stage_file(
     (moved to the partial name, not copied); either is refused when its identity is not
     ``identity`` (unless ``overwrite``, which starts afresh). When the block exits
     normally, the partial file is renamed onto ``output``; when it raises, the partial
-    file stays for the next run to resume.
+    file stays for the next run to resume. Another process building the same output waits
+    (``output_lock``).
     """
     output = Path(output)
+    with output_lock(output):
+        with _stage_file_locked(output, identity, what, overwrite, flag, **extra) as h5:
+            yield h5
+
+
+@contextmanager
+def _stage_file_locked(output: Path, identity: dict, what: str, overwrite: bool, flag: str, **extra):
     partial = partial_path(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     if overwrite:

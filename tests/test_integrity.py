@@ -349,3 +349,32 @@ def test_intrinsics_file_is_validated(tmp_path):
         read_intrinsics(f)
     f.write_text("a.png SIMPLE_RADIAL 640 480 525 320 240 0.01\n")
     assert read_intrinsics(f)["a.png"]["model"] == "SIMPLE_RADIAL"
+
+
+def test_two_writers_of_one_output_take_turns(tmp_path):
+    """Two processes building the same stage output (or pseudo-GT cache): the second waits
+    for the first to commit, then resumes from its finished file, instead of both writing
+    the same partial file (which lost a shared training cache once)."""
+    import threading
+    import time
+
+    from plloc.io import partial_path, stage_file
+
+    out, order, entered = tmp_path / "f.h5", [], threading.Event()
+
+    def first():
+        with stage_file(out, {"a": 1}, "features") as h5:
+            entered.set()
+            h5.attrs["who"] = "first"
+            time.sleep(0.5)
+            order.append("first committed")
+
+    t = threading.Thread(target=first)
+    t.start()
+    entered.wait()
+    with stage_file(out, {"a": 1}, "features") as h5:
+        order.append("second in")
+        assert h5.attrs["who"] == "first"
+    t.join()
+    assert order == ["first committed", "second in"]
+    assert out.is_file() and not partial_path(out).exists()

@@ -340,6 +340,33 @@ def test_keypoint_placement_term(tiny_setup):
     assert head.grad is not None and head.grad.abs().sum() > 0
 
 
+def test_window_distribution_term(tiny_setup):
+    """``w_kp_kl``: KL between DKD's window weights of teacher and student; zero for maps
+    that differ by a constant in each window, positive for a shifted peak, and it trains
+    the score head."""
+    from plloc.models.upal import window_patches
+    from plloc.train.trainer import window_kl
+
+    yy, xx = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    blob = torch.exp(-((xx - 10.3) ** 2 + (yy - 20) ** 2) / 2)[None]
+    rows, cols = nms_cells(blob, 5, 2)
+    win = window_patches(blob, rows, cols, 2)
+    assert win.shape == (len(rows), 25) and torch.equal(win[0].reshape(5, 5), blob[0, 18:23, 8:13])
+    assert window_kl(win, win + 0.4).abs() < 1e-6
+    moved = torch.exp(-((xx - 11.0) ** 2 + (yy - 20) ** 2) / 2)[None]
+    assert window_kl(win, window_patches(moved, rows, cols, 2)) > 0.1
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"w_kp_kl": 1.0, "out": "run/kl"})
+    tiny_setup.write_text(json.dumps(raw))
+    trainer = Trainer(TrainConfig.from_file(tiny_setup))
+    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params))
+    losses = trainer.losses(batch)
+    assert "kp_kl" in losses and torch.isfinite(losses["kp_kl"]) and losses["kp_kl"] > 0
+    losses["kp_kl"].backward()
+    head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
+    assert head.grad is not None and head.grad.abs().sum() > 0
+
+
 def test_bad_training_config(tmp_path):
     p = tmp_path / "c.json"
     p.write_text('{"stepz": 3}')

@@ -535,6 +535,18 @@ def nms_cells(
     return idx // w, idx % w
 
 
+def window_patches(
+    heatmap: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, radius: int
+) -> torch.Tensor:
+    """The (2r+1)^2 values of a 1 x H x W heatmap around each given cell (at least
+    ``radius`` px from the border), row-major: N x (2r+1)^2."""
+    ks = 2 * radius + 1
+    r = torch.arange(-radius, radius + 1, device=heatmap.device)
+    pr = (rows[:, None, None] + r[None, :, None]).expand(-1, ks, ks)
+    pc = (cols[:, None, None] + r[None, None, :]).expand(-1, ks, ks)
+    return heatmap[0][pr, pc].reshape(-1, ks * ks)
+
+
 def soft_argmax_at(
     heatmap: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor, radius: int, temperature: float = 0.1
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -542,11 +554,8 @@ def soft_argmax_at(
     (2r+1)^2 windows centred on the given cells (at least ``radius`` px from the border).
     Returns keypoints N x 2 (x, y, integer pixel centres; differentiable in the heatmap)
     and their dispersity N."""
-    ks = 2 * radius + 1
+    patch = window_patches(heatmap, rows, cols, radius)  # N x ks^2
     r = torch.arange(-radius, radius + 1, device=heatmap.device)
-    pr = (rows[:, None, None] + r[None, :, None]).expand(-1, ks, ks)
-    pc = (cols[:, None, None] + r[None, None, :]).expand(-1, ks, ks)
-    patch = heatmap[0][pr, pc].reshape(-1, ks * ks)  # N x ks^2
     grid = torch.stack(torch.meshgrid(r, r, indexing="ij"), dim=-1).reshape(-1, 2).flip(-1)
     grid = grid.to(patch.dtype)  # (dx, dy) per window cell
     wts = torch.exp((patch - patch.max(dim=1, keepdim=True).values.detach()) / temperature)

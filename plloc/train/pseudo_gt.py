@@ -146,9 +146,29 @@ def build_cache(
     content (``entry_identity``: image bytes, name, options): an entry computed from
     another image file or with other options is recomputed, never reused.
     """
+    from ..io import output_lock
+
+    with output_lock(cache):  # two trainers sharing a cache: the second waits, then reads it
+        return _build_cache_locked(images, Path(cache), conf, workers)
+
+
+def load_fields(
+    images: dict[str, Path], cache: str | Path, conf: PseudoGTConfig, workers: int | None = None
+) -> dict[str, np.ndarray]:
+    """``build_cache``, then the fields of ``images`` read from it, under one lock (so that
+    another process extending the same cache cannot move it away between the two)."""
+    from ..io import output_lock, read_arrays
+
+    with output_lock(cache):
+        _build_cache_locked(images, Path(cache), conf, workers)
+        return read_arrays(cache, cache_identities(images, conf))
+
+
+def _build_cache_locked(
+    images: dict[str, Path], cache: Path, conf: PseudoGTConfig, workers: int | None
+) -> Path:
     from ..io import append_array, array_names
 
-    cache = Path(cache)
     want = cache_identities(images, conf)
     if cache.is_file():
         stored = array_names(cache)

@@ -46,7 +46,7 @@ from ..config import check_choice, config_from_dict
 from ..evaluation import point_errors
 from ..io import digest
 from ..matching import match_points
-from ..models.upal import DF_RADIUS, UPAL, dkd, nms_cells, soft_argmax_at
+from ..models.upal import DF_RADIUS, UPAL, dkd, nms_cells, soft_argmax_at, window_patches
 from ..models.weights import load_network, sha256
 from .homography import HomographyParams
 
@@ -98,6 +98,10 @@ class TrainConfig:
     # keypoint placement (beyond the paper): the student's soft-argmax in the windows of the
     # teacher's top desc_keypoints NMS maxima should land on the teacher's sub-pixel keypoints
     w_kp: float = 0.0
+    # window distributions (beyond the paper): in the same windows, KL from the teacher's DKD
+    # weights softmax(t / T) to the student's softmax(s / T), T = DKD's temperature, so that
+    # the whole local shape of the map (what DKD reads) follows the teacher, not only its mean
+    w_kp_kl: float = 0.0
     # feature hint (beyond the paper): 1 - cos(A Fn_student, Fn_teacher) per pixel, A a 1x1 adapter
     w_feat: float = 0.0
     feat_teacher: str | None = None
@@ -200,6 +204,15 @@ def warp_torch(H: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     return p[:, :2] / p[:, 2:3]
 
 
+def window_kl(teacher: torch.Tensor, student: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
+    """Mean over windows (N x K map values) of KL(softmax(teacher / T) || softmax(student / T)):
+    DKD's soft-argmax weights of the student should be the teacher's (0 when the two maps
+    differ by a constant in each window)."""
+    logp = torch.log_softmax(teacher.float() / temperature, dim=1)
+    logq = torch.log_softmax(student.float() / temperature, dim=1)
+    return (logp.exp() * (logp - logq)).sum(1).mean()
+
+
 def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float) -> torch.Tensor:
     """Symmetric InfoNCE: row i of a (N x D) should match row i of b and no other."""
     logits = a @ b.T / temperature
@@ -263,9 +276,8 @@ def _check_trainable(names) -> None:
 
 class Trainer:
     def __init__(self, conf: TrainConfig):
-        from ..io import read_arrays
         from .data import TrainSet, find_images
-        from .pseudo_gt import PseudoGTConfig, build_cache, cache_identities, load_training_image
+        from .pseudo_gt import PseudoGTConfig, cache_identities, load_fields, load_training_image
 
         self.conf = conf
         _check_trainable(conf.trainable)  # before the pseudo-GT and teachers: a bad config fails at once
@@ -280,8 +292,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         paths = find_images(conf.images, exclude=conf.exclude)
         pconf = PseudoGTConfig(num_warps=conf.df_warps, max_side=conf.df_max_side, seed=conf.df_seed)
-        build_cache(paths, conf.df_cache, pconf)
-        fields_ = read_arrays(conf.df_cache, cache_identities(paths, pconf))
+        fields_ = load_fields(paths, conf.df_cache, pconf)
         imgs = {n: load_training_image(p, conf.df_max_side) for n, p in paths.items()}
         hold = {n for n in imgs if any(h in n for h in conf.holdout)}
         if not hold or len(hold) == len(imgs):
@@ -460,19 +471,28 @@ class Trainer:
             desc = heat.detach() * 0
         total = conf.w_heat * heat + conf.w_df * dfl + conf.w_desc * desc
         out_losses = {"total": total, "heat": heat, "df": dfl, "desc": desc}
-        if conf.w_kp > 0:
-            terms = []
+        if conf.w_kp > 0 or conf.w_kp_kl > 0:
+            terms, kls = [], []
             for b in range(image.shape[0]):
                 t = target[b]
                 rows, cols = nms_cells(t, conf.desc_keypoints, conf.nms_radius)
                 if len(rows):
+                    s_map = out.heatmap[b].float()
                     kt, _ = soft_argmax_at(t, rows, cols, conf.nms_radius)
-                    ks, _ = soft_argmax_at(out.heatmap[b].float(), rows, cols, conf.nms_radius)
+                    ks, _ = soft_argmax_at(s_map, rows, cols, conf.nms_radius)
                     terms.append(((ks - kt) ** 2).sum(1).add(1e-8).sqrt().mean())
+                    if conf.w_kp_kl > 0:
+                        r = conf.nms_radius
+                        win_t, win_s = window_patches(t, rows, cols, r), window_patches(s_map, rows, cols, r)
+                        kls.append(window_kl(win_t, win_s))
             if terms:
                 kp = torch.stack(terms).mean()
                 out_losses["total"] = out_losses["total"] + conf.w_kp * kp
                 out_losses["kp"] = kp
+            if kls:
+                kl = torch.stack(kls).mean()
+                out_losses["total"] = out_losses["total"] + conf.w_kp_kl * kl
+                out_losses["kp_kl"] = kl
         if hint is not None:
             feat = 1 - F.cosine_similarity(self.adapter(out.features.float()), hint.float(), dim=1).mean()
             out_losses["total"] = out_losses["total"] + conf.w_feat * feat
