@@ -173,17 +173,23 @@ def output_lock(output: str | Path) -> Iterator[None]:
         yield
         return
     output = Path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    with open(output.with_name(output.name + ".lock"), "a") as f:
+    lock = output.with_name(output.name + ".lock")
+    try:
+        output.parent.mkdir(parents=True, exist_ok=True)
+        f = open(lock, "a")
+    except OSError as e:  # a read-only folder (e.g. a finished cache shared read-only): no lock
+        logger.debug("No lock for %s (%s).", output, e)
+        yield
+        return
+    with f:  # closing the file releases the lock, also when the block raises
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             logger.warning("Waiting for another process that is writing %s ...", output)
             fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
+        except OSError as e:  # a file system without flock (some network mounts)
+            logger.warning("Cannot lock %s (%s): do not run two processes on it at once.", lock, e)
+        yield
 
 
 @contextmanager

@@ -378,3 +378,11 @@ def test_two_writers_of_one_output_take_turns(tmp_path):
     t.join()
     assert order == ["first committed", "second in"]
     assert out.is_file() and not partial_path(out).exists()
+    # where no lock file can be made (a read-only folder; here the name is taken by a
+    # folder), the output is still written, without the lock
+    other = tmp_path / "g.h5"
+    (tmp_path / "g.h5.lock").mkdir()
+    with stage_file(other, {"a": 1}, "features") as h5:
+        h5.attrs["who"] = "unlocked"
+    with h5py.File(other) as h5:
+        assert h5.attrs["who"] == "unlocked"
