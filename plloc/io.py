@@ -41,6 +41,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -162,34 +163,47 @@ def partial_path(output: Path) -> Path:
     return output.with_name(output.name + ".partial")
 
 
+_HELD_LOCKS = threading.local()  # the outputs this thread holds a lock on (re-entry)
+
+
 @contextmanager
 def output_lock(output: str | Path) -> Iterator[None]:
     """Hold an exclusive lock on building ``output`` (``<output>.lock``, an advisory flock):
-    a second process building the same file waits until the first is done, then finds its
-    result, instead of both resuming the same partial file. No-op where flock is missing."""
+    a second process (or thread) building the same file waits until the first is done, then
+    finds its result, instead of both resuming the same partial file. Re-entrant within a
+    thread. Without a lock (no fcntl, a folder where no lock file can be made, a file system
+    without flock) the block runs unlocked."""
+    output = Path(output).absolute()
+    held = _HELD_LOCKS.__dict__.setdefault("paths", set())
+    if output in held:
+        yield
+        return
+    fd = None
     try:
         import fcntl
-    except ImportError:  # not POSIX
-        yield
-        return
-    output = Path(output)
-    lock = output.with_name(output.name + ".lock")
-    try:
+
         output.parent.mkdir(parents=True, exist_ok=True)
-        f = open(lock, "a")
-    except OSError as e:  # a read-only folder (e.g. a finished cache shared read-only): no lock
+        # read-only descriptor: flock needs no write access, so another user's lock file works
+        fd = os.open(output.with_name(output.name + ".lock"), os.O_RDONLY | os.O_CREAT, 0o666)
+    except ImportError:  # not POSIX
+        pass
+    except OSError as e:  # a read-only folder (e.g. a finished cache shared read-only)
         logger.debug("No lock for %s (%s).", output, e)
-        yield
-        return
-    with f:  # closing the file releases the lock, also when the block raises
+    if fd is not None:
         try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             logger.warning("Waiting for another process that is writing %s ...", output)
-            fcntl.flock(f, fcntl.LOCK_EX)
+            fcntl.flock(fd, fcntl.LOCK_EX)
         except OSError as e:  # a file system without flock (some network mounts)
-            logger.warning("Cannot lock %s (%s): do not run two processes on it at once.", lock, e)
+            logger.warning("Cannot lock %s (%s): do not run two processes on it at once.", output, e)
+    held.add(output)
+    try:
         yield
+    finally:
+        held.discard(output)
+        if fd is not None:
+            os.close(fd)  # releases the lock
 
 
 @contextmanager

@@ -55,9 +55,11 @@ def test_two_workers_equal_one_process_and_resume(tmp_path, random_checkpoint, p
     plloc_cli("match", tmp_path / "single.h5", "--exhaustive", "-o", tmp_path / "single_m.h5", "--threads", 1)
     proc = plloc_cli("extract", root, "-o", tmp_path / "dist.h5", *common, "--workers", 2)
     assert "Features written" in proc.stdout
+    assert "Discarding" not in proc.stdout + proc.stderr  # (the shards' lock files are not shards)
     assert same(tmp_path / "single.h5", tmp_path / "dist.h5")
-    plloc_cli("match", tmp_path / "dist.h5", "--exhaustive", "-o", tmp_path / "dist_m.h5", "--threads", 1,
-              "--workers", 2)  # fmt: skip
+    dist, dist_m = tmp_path / "dist.h5", tmp_path / "dist_m.h5"
+    proc = plloc_cli("match", dist, "--exhaustive", "-o", dist_m, "--threads", 1, "--workers", 2)
+    assert "Discarding" not in proc.stdout + proc.stderr
     assert same(tmp_path / "single_m.h5", tmp_path / "dist_m.h5")
     assert not (tmp_path / "dist.h5.shards").exists()
     # a killed run: the workers finished two images, the driver never merged them; the

@@ -371,7 +371,7 @@ def test_two_writers_of_one_output_take_turns(tmp_path):
 
     t = threading.Thread(target=first)
     t.start()
-    entered.wait()
+    assert entered.wait(10)
     with stage_file(out, {"a": 1}, "features") as h5:
         order.append("second in")
         assert h5.attrs["who"] == "first"
@@ -386,3 +386,14 @@ def test_two_writers_of_one_output_take_turns(tmp_path):
         h5.attrs["who"] = "unlocked"
     with h5py.File(other) as h5:
         assert h5.attrs["who"] == "unlocked"
+    # re-entrant within a thread (a nested build of the same output does not wait for itself)
+    from plloc.io import output_lock
+
+    def nested():
+        with output_lock(out), output_lock(out):
+            order.append("nested")
+
+    n = threading.Thread(target=nested, daemon=True)
+    n.start()
+    n.join(10)
+    assert order[-1] == "nested"

@@ -352,7 +352,7 @@ def test_window_distribution_term(tiny_setup):
     rows, cols = nms_cells(blob, 5, 2)
     win = window_patches(blob, rows, cols, 2)
     assert win.shape == (len(rows), 25) and torch.equal(win[0].reshape(5, 5), blob[0, 18:23, 8:13])
-    assert window_kl(win, win + 0.4).abs() < 1e-6
+    assert window_kl(win, win + torch.linspace(-0.5, 0.5, len(win))[:, None]).abs() < 1e-6
     moved = torch.exp(-((xx - 11.0) ** 2 + (yy - 20) ** 2) / 2)[None]
     assert window_kl(win, window_patches(moved, rows, cols, 2)) > 0.1
     raw = json.loads(tiny_setup.read_text())
@@ -365,6 +365,47 @@ def test_window_distribution_term(tiny_setup):
     losses["kp_kl"].backward()
     head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
     assert head.grad is not None and head.grad.abs().sum() > 0
+
+
+def test_image_weighting_favours_long_lines(tiny_setup, monkeypatch):
+    """``image_weighting``: "long_lines" draws images with long straight edges more often
+    than texture; "uniform" keeps the draws of the runs before the option."""
+    from plloc.train.data import TrainSet, long_line_weights
+
+    rng = np.random.default_rng(0)
+    blocks = np.full((240, 320, 3), 60, np.uint8)
+    for x in range(20, 300, 40):  # long vertical and horizontal edges
+        blocks[:, x : x + 20] = 200
+    blocks[100:140] = 120
+    noise = rng.integers(0, 255, (240, 320, 3)).astype(np.uint8)
+    w = long_line_weights({"blocks": blocks, "noise": noise, "flat": np.full_like(noise, 90)})
+    assert w["blocks"] > 3 * w["noise"] and w["flat"] == 0.25, w  # (no lines: the floor)
+    imgs = {"a": blocks, "b": noise}
+    fields = {k: np.zeros(v.shape[:2], np.float16) for k, v in imgs.items()}
+    params = HomographyParams()
+    import plloc.train.data as data
+
+    seen, real = [], data.warp_sample
+    spy = lambda img, *a, **k: seen.append(img is noise) or real(img, *a, **k)  # noqa: E731
+    monkeypatch.setattr(data, "warp_sample", spy)
+    TrainSet(imgs, fields).batch(np.random.default_rng(5), 6, 32, params)
+    assert seen == np.random.default_rng(5).integers(0, 2, 6).astype(bool).tolist()  # the old draws
+    weighted = TrainSet(imgs, fields, {"a": 9.0, "b": 1.0})
+    assert weighted.p.tolist() == [0.9, 0.1]
+    seen.clear()
+    weighted.batch(np.random.default_rng(1), 400, 16, params)
+    assert 0.05 < sum(seen) / 400 < 0.16  # "b" (the noise image) a tenth of the draws
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"image_weighting": "lines"})
+    tiny_setup.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match="image_weighting"):
+        Trainer(TrainConfig.from_file(tiny_setup))
+    raw.update({"image_weighting": "long_lines", "out": "run/w"})
+    tiny_setup.write_text(json.dumps(raw))
+    t = Trainer(TrainConfig.from_file(tiny_setup))
+    expect = long_line_weights(t.train_set.images)
+    expect = np.array([expect[n] for n in t.train_set.names])
+    assert np.allclose(t.train_set.p, expect / expect.sum())
 
 
 def test_bad_training_config(tmp_path):

@@ -117,6 +117,9 @@ class TrainConfig:
     # "source": patches with the training image's aspect ratio squeezed onto the square crop
     # (every run up to cpu_v9_kp_scale.json; a checkpoint without this key was trained so)
     crop_aspect: str = "output"
+    # "uniform": every training image equally often; "long_lines": images drawn in proportion to
+    # their long LSD segments (man-made structure; ``long_line_weights``, clipped to 0.25-4x the median)
+    image_weighting: str = "uniform"
     eval_every: int = 100
     ckpt_every: int = 50
     keep_every: int = 0  # also keep a copy of the weights every this many steps (selection)
@@ -276,13 +279,14 @@ def _check_trainable(names) -> None:
 
 class Trainer:
     def __init__(self, conf: TrainConfig):
-        from .data import TrainSet, find_images
+        from .data import TrainSet, find_images, long_line_weights
         from .pseudo_gt import PseudoGTConfig, cache_identities, load_fields, load_training_image
 
         self.conf = conf
         _check_trainable(conf.trainable)  # before the pseudo-GT and teachers: a bad config fails at once
         check_choice(conf.crop_aspect, ("output", "source"), "crop_aspect")
         check_choice(conf.desc_loss, ("l1", "cos"), "desc_loss")
+        check_choice(conf.image_weighting, ("uniform", "long_lines"), "image_weighting")
         if conf.w_feat > 0 and conf.feat_teacher is None:
             raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
         if conf.threads:
@@ -299,7 +303,9 @@ class Trainer:
             raise ValueError(
                 f"holdout {conf.holdout} must select some but not all of the {len(imgs)} images."
             )
-        self.train_set = TrainSet({n: v for n, v in imgs.items() if n not in hold}, fields_)
+        train_imgs = {n: v for n, v in imgs.items() if n not in hold}
+        weights = long_line_weights(train_imgs) if conf.image_weighting == "long_lines" else None
+        self.train_set = TrainSet(train_imgs, fields_, weights)
         self.holdout = TrainSet({n: v for n, v in imgs.items() if n in hold}, fields_)
         self.params = HomographyParams(
             conf.patch_ratio,
