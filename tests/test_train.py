@@ -1,6 +1,7 @@
 """Training pipeline: pseudo-GT DF, samples, losses, a tiny resumable run, export."""
 
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -314,6 +315,20 @@ def test_feature_hint(tiny_setup, tmp_path):
         Trainer(TrainConfig.from_file(cfg))
 
 
+def _term_trains_score_head(config: Path, weight: str, key: str) -> None:
+    """With ``weight`` set to 1, the loss ``key`` is logged, positive, and reaches the score head."""
+    raw = json.loads(config.read_text())
+    raw.update({weight: 1.0, "out": f"run/{key}"})
+    config.write_text(json.dumps(raw))
+    trainer = Trainer(TrainConfig.from_file(config))
+    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params))
+    losses = trainer.losses(batch)
+    assert key in losses and torch.isfinite(losses[key]) and losses[key] > 0
+    losses[key].backward()
+    head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
+    assert head.grad is not None and head.grad.abs().sum() > 0
+
+
 def test_keypoint_placement_term(tiny_setup):
     """``w_kp``: soft-argmax in the teacher's NMS windows; zero offset on a blob centred on
     its cell, the right sign off it; the term is logged and reaches the score head."""
@@ -328,16 +343,7 @@ def test_keypoint_placement_term(tiny_setup):
             assert off.abs().max() < 1e-5
         else:
             assert off[0] > 0.1 and off[1] < -0.05 and off.abs().max() < 0.5
-    raw = json.loads(tiny_setup.read_text())
-    raw.update({"w_kp": 1.0, "out": "run/kp"})
-    tiny_setup.write_text(json.dumps(raw))
-    trainer = Trainer(TrainConfig.from_file(tiny_setup))
-    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params))
-    losses = trainer.losses(batch)
-    assert "kp" in losses and torch.isfinite(losses["kp"]) and losses["kp"] > 0
-    losses["kp"].backward()
-    head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
-    assert head.grad is not None and head.grad.abs().sum() > 0
+    _term_trains_score_head(tiny_setup, "w_kp", "kp")
 
 
 def test_window_distribution_term(tiny_setup):
@@ -355,16 +361,7 @@ def test_window_distribution_term(tiny_setup):
     assert window_kl(win, win + torch.linspace(-0.5, 0.5, len(win))[:, None]).abs() < 1e-6
     moved = torch.exp(-((xx - 11.0) ** 2 + (yy - 20) ** 2) / 2)[None]
     assert window_kl(win, window_patches(moved, rows, cols, 2)) > 0.1
-    raw = json.loads(tiny_setup.read_text())
-    raw.update({"w_kp_kl": 1.0, "out": "run/kl"})
-    tiny_setup.write_text(json.dumps(raw))
-    trainer = Trainer(TrainConfig.from_file(tiny_setup))
-    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params))
-    losses = trainer.losses(batch)
-    assert "kp_kl" in losses and torch.isfinite(losses["kp_kl"]) and losses["kp_kl"] > 0
-    losses["kp_kl"].backward()
-    head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
-    assert head.grad is not None and head.grad.abs().sum() > 0
+    _term_trains_score_head(tiny_setup, "w_kp_kl", "kp_kl")
 
 
 def test_image_weighting_favours_long_lines(tiny_setup, monkeypatch):
