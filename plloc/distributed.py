@@ -56,8 +56,8 @@ def merge_shards(h5, output: Path, identity: dict) -> int:
     if not folder.is_dir():
         return 0
     copied = 0
-    shards = [p for p in sorted(folder.glob("shard_*.h5*")) if not p.name.endswith(".lock")]
-    for shard in shards:  # finished shards and partial ones of killed workers, not their locks
+    # finished shards and the partial ones of killed workers (not the other files beside them)
+    for shard in sorted([*folder.glob("shard_*.h5"), *folder.glob("shard_*.h5.partial")]):
         try:
             src = h5py.File(shard, "r")
         except OSError:

@@ -221,42 +221,36 @@ def stage_file(
     """
     output = Path(output)
     with output_lock(output):
-        with _stage_file_locked(output, identity, what, overwrite, flag, **extra) as h5:
-            yield h5
-
-
-@contextmanager
-def _stage_file_locked(output: Path, identity: dict, what: str, overwrite: bool, flag: str, **extra):
-    partial = partial_path(output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    if overwrite:
-        partial.unlink(missing_ok=True)
-    h5 = None
-    if partial.exists():
-        try:
+        partial = partial_path(output)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        if overwrite:
+            partial.unlink(missing_ok=True)
+        h5 = None
+        if partial.exists():
+            try:
+                h5 = h5py.File(partial, "a")
+            except OSError:
+                logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
+                partial.unlink()
+        if h5 is None and output.exists() and not overwrite:
+            with open_h5(output) as old:
+                check_header(old, identity, what, flag)
+            os.replace(output, partial)
             h5 = h5py.File(partial, "a")
-        except OSError:
-            logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
-            partial.unlink()
-    if h5 is None and output.exists() and not overwrite:
-        with open_h5(output) as old:
-            check_header(old, identity, what, flag)
-        os.replace(output, partial)
-        h5 = h5py.File(partial, "a")
-    if h5 is not None:
+        if h5 is not None:
+            try:
+                check_header(h5, identity, what, flag)
+            except StageMismatch:
+                h5.close()
+                raise
+        else:
+            h5 = h5py.File(partial, "w")
+            write_header(h5, identity, **extra)
         try:
-            check_header(h5, identity, what, flag)
-        except StageMismatch:
+            yield h5
+        finally:
             h5.close()
-            raise
-    else:
-        h5 = h5py.File(partial, "w")
-        write_header(h5, identity, **extra)
-    try:
-        yield h5
-    finally:
-        h5.close()
-    os.replace(partial, output)
+        os.replace(partial, output)
 
 
 # ---- features.h5 ---------------------------------------------------------------------------

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..image import IMAGE_EXTENSIONS
-from .homography import HomographyParams, local_scale, quad_to_rect, sample_quad
+from .homography import HomographyParams, local_scale, random_homography
 
 
 def find_images(roots: list[str | Path], exclude: list[str] = ()) -> dict[str, Path]:
@@ -56,7 +56,7 @@ def warp_sample(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One crop: (image S x S x 3 float, df S x S, valid S x S, H source->crop)."""
     h, w = img.shape[:2]
-    H = quad_to_rect(sample_quad(rng, (h, w), params, (size, size)), (size, size))
+    H = random_homography(rng, (h, w), (size, size), params)
     warped = cv2.warpPerspective(img, H, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     valid_src = np.isfinite(df).astype(np.uint8)
     dfw = cv2.warpPerspective(np.nan_to_num(df, nan=5.0), H, (size, size), flags=cv2.INTER_LINEAR)

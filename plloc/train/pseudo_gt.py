@@ -146,53 +146,47 @@ def build_cache(
     content (``entry_identity``: image bytes, name, options): an entry computed from
     another image file or with other options is recomputed, never reused.
     """
-    from ..io import output_lock
+    from ..io import append_array, array_names, output_lock, partial_path
 
+    cache = Path(cache)
     with output_lock(cache):  # two trainers sharing a cache: the second waits, then reads it
-        return _build_cache_locked(images, Path(cache), conf, workers)
+        want = cache_identities(images, conf)
+        if cache.is_file():
+            stored = array_names(cache)
+            if all(stored.get(n) == i for n, i in want.items()):
+                return cache
+        partial = partial_path(cache)
+        if cache.is_file() and not partial.exists():
+            os.replace(cache, partial)  # a cache missing (or with stale) images: extend it
+        stored = array_names(partial) if partial.is_file() else {}
+        done = {n for n, i in want.items() if stored.get(n) == i}
+        if stored and len(done) < len(set(stored) & set(want)):
+            logger.info(
+                "Recomputing %d cached field(s) whose image or options changed.",
+                len(set(stored) & set(want)) - len(done),
+            )
+        todo = [(n, str(p), conf) for n, p in sorted(images.items()) if n not in done]
+        workers = workers or min(2, os.cpu_count() or 1)
+        bar = tqdm(total=len(images), initial=len(images) - len(todo), desc="pseudo-GT DF", unit="img")
+        if todo:
+            # spawn, not fork: the parent may already run numba/torch thread pools
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                for name, df in pool.map(_one, todo, chunksize=4):
+                    append_array(partial, name, df.astype(np.float16), attrs={"identity": want[name]})
+                    bar.update()
+        bar.close()
+        os.replace(partial, cache)
+        return cache
 
 
 def load_fields(
     images: dict[str, Path], cache: str | Path, conf: PseudoGTConfig, workers: int | None = None
 ) -> dict[str, np.ndarray]:
     """``build_cache``, then the fields of ``images`` read from it, under one lock (so that
-    another process extending the same cache cannot move it away between the two)."""
+    another process extending the same cache cannot move it away between the two; the lock
+    is re-entrant, so ``build_cache`` takes it again)."""
     from ..io import output_lock, read_arrays
 
     with output_lock(cache):
-        _build_cache_locked(images, Path(cache), conf, workers)
+        build_cache(images, cache, conf, workers)
         return read_arrays(cache, cache_identities(images, conf))
-
-
-def _build_cache_locked(
-    images: dict[str, Path], cache: Path, conf: PseudoGTConfig, workers: int | None
-) -> Path:
-    from ..io import append_array, array_names
-
-    want = cache_identities(images, conf)
-    if cache.is_file():
-        stored = array_names(cache)
-        if all(stored.get(n) == i for n, i in want.items()):
-            return cache
-    partial = cache.with_name(cache.name + ".partial")
-    if cache.is_file() and not partial.exists():
-        os.replace(cache, partial)  # a cache missing (or with stale) images: extend it
-    stored = array_names(partial) if partial.is_file() else {}
-    done = {n for n, i in want.items() if stored.get(n) == i}
-    if stored and len(done) < len(set(stored) & set(want)):
-        logger.info(
-            "Recomputing %d cached field(s) whose image or options changed.",
-            len(set(stored) & set(want)) - len(done),
-        )
-    todo = [(n, str(p), conf) for n, p in sorted(images.items()) if n not in done]
-    workers = workers or min(2, os.cpu_count() or 1)
-    bar = tqdm(total=len(images), initial=len(images) - len(todo), desc="pseudo-GT DF", unit="img")
-    if todo:
-        # spawn, not fork: the parent may already run numba/torch thread pools
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for name, df in pool.map(_one, todo, chunksize=4):
-                append_array(partial, name, df.astype(np.float16), attrs={"identity": want[name]})
-                bar.update()
-    bar.close()
-    os.replace(partial, cache)
-    return cache
