@@ -413,3 +413,19 @@ def test_bad_training_config(tmp_path):
     p.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         TrainConfig.from_file(p)
+
+
+def test_shipped_training_configs_load_and_point_at_the_project_layout():
+    """Every config in pipelines/train parses (no unknown or misspelt option) and its relative
+    paths resolve to ../shared (data, teachers) and the repo's runs/ folder, wherever it is run from."""
+    repo = Path(__file__).resolve().parents[1]
+    configs = sorted((repo / "pipelines" / "train").glob("*.json"))
+    assert len(configs) >= 20
+    shared, runs = repo.parent / "shared" / "data", repo / "runs"
+    for path in configs:
+        conf = TrainConfig.from_file(path)
+        for p in [*conf.images, conf.desc_teacher, *conf.heat_teachers]:
+            assert Path(p).is_relative_to(shared), (path.name, p)
+        for p in [conf.df_cache, conf.out, *([conf.init] if conf.init else [])]:
+            assert Path(p).is_relative_to(runs), (path.name, p)
+        assert conf.crop_aspect in ("output", "source") and conf.desc_loss in ("l1", "cos"), path.name
