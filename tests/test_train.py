@@ -416,8 +416,9 @@ def test_bad_training_config(tmp_path):
 
 
 def test_shipped_training_configs_load_and_point_at_the_project_layout():
-    """Every config in pipelines/train parses (no unknown or misspelt option) and its relative
-    paths resolve to ../shared (data, teachers) and the repo's runs/ folder, wherever it is run from."""
+    """Every config in pipelines/train parses (no unknown or misspelt option, no value the
+    trainer refuses) and its relative paths resolve to ../shared (data, teachers) and the
+    repo's runs/ folder, wherever it is run from."""
     repo = Path(__file__).resolve().parents[1]
     configs = sorted((repo / "pipelines" / "train").glob("*.json"))
     assert len(configs) >= 20
@@ -428,4 +429,4 @@ def test_shipped_training_configs_load_and_point_at_the_project_layout():
             assert Path(p).is_relative_to(shared), (path.name, p)
         for p in [conf.df_cache, conf.out, *([conf.init] if conf.init else [])]:
             assert Path(p).is_relative_to(runs), (path.name, p)
-        assert conf.crop_aspect in ("output", "source") and conf.desc_loss in ("l1", "cos"), path.name
+        conf.check()  # the option values the trainer checks before loading anything

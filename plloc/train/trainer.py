@@ -156,6 +156,15 @@ class TrainConfig:
     def from_dict(cls, raw: dict) -> TrainConfig:
         return config_from_dict(cls, raw, "training")
 
+    def check(self) -> None:
+        """Refuse option values the trainer cannot use (without loading any data)."""
+        _check_trainable(self.trainable)
+        check_choice(self.crop_aspect, ("output", "source"), "crop_aspect")
+        check_choice(self.desc_loss, ("l1", "cos"), "desc_loss")
+        check_choice(self.image_weighting, ("uniform", "long_lines"), "image_weighting")
+        if self.w_feat > 0 and self.feat_teacher is None:
+            raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
+
 
 def _device(name: str) -> torch.device:
     if name == "auto":
@@ -283,12 +292,7 @@ class Trainer:
         from .pseudo_gt import PseudoGTConfig, cache_identities, load_fields, load_training_image
 
         self.conf = conf
-        _check_trainable(conf.trainable)  # before the pseudo-GT and teachers: a bad config fails at once
-        check_choice(conf.crop_aspect, ("output", "source"), "crop_aspect")
-        check_choice(conf.desc_loss, ("l1", "cos"), "desc_loss")
-        check_choice(conf.image_weighting, ("uniform", "long_lines"), "image_weighting")
-        if conf.w_feat > 0 and conf.feat_teacher is None:
-            raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
+        conf.check()  # before the pseudo-GT and teachers: a bad config fails at once
         if conf.threads:
             torch.set_num_threads(conf.threads)
         self.device = _device(conf.device)
