@@ -2,9 +2,10 @@
 SDDH on its own feature map), so the gap between two models can be split into detection and
 description. Validation data only, the protocol of ``evaluate_validation.py``.
 
-    python pipelines/evaluate_swap.py [--weights A.pt] [--resize 1024] [--max-keypoints 2048]
+    python pipelines/evaluate_swap.py [--weights A.pt] [--other B.pt] [--resize 1024] [--max-keypoints 2048]
 
-Rows: S = the embedded model (or --weights), T16 / T32 = ALIKED-n16 / -n32 through plloc.
+Rows: S = the embedded model (or --weights), O = a second plloc model (--other, e.g. a
+candidate checkpoint), T16 / T32 = ALIKED-n16 / -n32 through plloc.
 """
 
 from __future__ import annotations
@@ -31,21 +32,30 @@ COMBOS = [("S", "S"), ("T16", "T16"), ("T32", "T32"), ("S", "T16"), ("S", "T32")
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--weights", default=None, help="the model S (default: embedded)")
+    ap.add_argument("--weights", default=None, help="the model S ('embedded', the default)")
+    ap.add_argument("--other", default=None, help="a second model O, swapped with S")
     ap.add_argument("--resize", type=int, default=1024)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     args = ap.parse_args()
+    args.weights = None if args.weights == "embedded" else args.weights
     if not ev.CASTLE.is_dir():
         sys.exit(f"castle-P19 not found at {ev.CASTLE} (../shared/data/validation).")
+    for opt, w in (("--weights", args.weights), ("--other", args.other)):
+        if w is not None and not Path(w).is_file():
+            sys.exit(f"{opt} {w}: no such weights file; give a plloc checkpoint or export (.pt).")
     models = {
         "S": plloc.load_model(args.weights),
         "T16": plloc.load_model(ev.SHARED / "teachers" / "aliked-n16.pth"),
         "T32": plloc.load_model(ev.SHARED / "teachers" / "aliked-n32.pth"),
     }
+    combos = list(COMBOS)
+    if args.other is not None:
+        models["O"] = plloc.load_model(args.other)
+        combos += [("O", "O"), ("S", "O"), ("O", "S")]
     rec = pycolmap.Reconstruction(str(ev.CASTLE / "sparse_gt"))
     pairs = ev.castle_pairs(rec, [1, 2, 3, 4])
     names = sorted({n for _, a, b in pairs for n in (a, b)})
-    feats: dict = {c: {} for c in COMBOS}
+    feats: dict = {c: {} for c in combos}
     with torch.inference_mode():
         for n in names:
             img = cv2.cvtColor(cv2.imread(str(ev.CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
@@ -59,13 +69,13 @@ def main() -> None:
                     dense[k] = m.net.forward_dense(x)
             kp = {k: dkd(d.heatmap[0].float(), args.max_keypoints, m.nms_radius)[0]
                   for (k, d), m in zip(dense.items(), models.values(), strict=True)}  # fmt: skip
-            for kk, dk in COMBOS:
+            for kk, dk in combos:
                 d = models[dk].net.descriptor_branch(dense[dk].features[0], kp[kk].float())
                 feats[(kk, dk)][n] = types.SimpleNamespace(
                     keypoints=(kp[kk].numpy() + 0.5) * scale, descriptors=d.numpy()
                 )
     print(f"{'kp / desc':<11}{'MNN':>6}{'prec@1':>8}{'AUC@10':>8}{'kp err':>8} | gap 4: prec@1, kp err")
-    for c in COMBOS:
+    for c in combos:
         s = ev.summarise_castle(ev.castle_metrics(feats[c], rec, pairs))
         a, g4 = s["all"], s["gap 4"]
         print(
