@@ -40,18 +40,16 @@ def main() -> None:
     args.weights = None if args.weights == "embedded" else args.weights
     if not ev.CASTLE.is_dir():
         sys.exit(f"castle-P19 not found at {ev.CASTLE} (../shared/data/validation).")
-    for opt, w in (("--weights", args.weights), ("--other", args.other)):
-        if w is not None and not Path(w).is_file():
-            sys.exit(f"{opt} {w}: no such weights file; give a plloc checkpoint or export (.pt).")
-    models = {
-        "S": plloc.load_model(args.weights),
-        "T16": plloc.load_model(ev.SHARED / "teachers" / "aliked-n16.pth"),
-        "T32": plloc.load_model(ev.SHARED / "teachers" / "aliked-n32.pth"),
-    }
+    weights = {"S": args.weights, "T16": ev.SHARED / "teachers" / "aliked-n16.pth"}
+    weights["T32"] = ev.SHARED / "teachers" / "aliked-n32.pth"
     combos = list(COMBOS)
     if args.other is not None:
-        models["O"] = plloc.load_model(args.other)
+        weights["O"] = args.other
         combos += [("O", "O"), ("S", "O"), ("O", "S")]
+    try:  # load_model names a missing or unreadable weights file
+        models = {k: plloc.load_model(w) for k, w in weights.items()}
+    except (FileNotFoundError, ValueError) as exc:
+        sys.exit(f"{exc} Check --weights / --other.")
     rec = pycolmap.Reconstruction(str(ev.CASTLE / "sparse_gt"))
     pairs = ev.castle_pairs(rec, [1, 2, 3, 4])
     names = sorted({n for _, a, b in pairs for n in (a, b)})
