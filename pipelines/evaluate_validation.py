@@ -214,6 +214,17 @@ def main() -> None:
     models = {w: (None if w == "embedded" else w) for w in args.weights}
     if not args.no_reference:
         models["ALIKED-n16"] = args.reference
+    try:  # every model before any work: load_model names a missing or unreadable weights file
+        loaded = {
+            label: plloc.load_model(
+                w,
+                max_keypoints=args.max_keypoints,
+                nms_radius=None if label == "ALIKED-n16" else args.nms,
+            )
+            for label, w in models.items()
+        }
+    except (FileNotFoundError, ValueError) as exc:
+        sys.exit(f"{exc} Check --weights / --reference.")
     rec = pycolmap.Reconstruction(str(CASTLE / "sparse_gt"))
     pairs = castle_pairs(rec, args.gaps)
     syn = [] if args.no_synthetic else synthetic_pairs(TrainConfig.from_file(args.config))
@@ -221,10 +232,8 @@ def main() -> None:
         f"castle-P19: {len(pairs)} pairs (gaps {args.gaps}) at {args.resize} px, "
         f"{args.max_keypoints} keypoints; synthetic: {len(syn)} held-out pairs"
     )
-    for label, weights in models.items():
+    for label, model in loaded.items():
         t0 = time.perf_counter()
-        nms = None if label == "ALIKED-n16" else args.nms
-        model = plloc.load_model(weights, max_keypoints=args.max_keypoints, nms_radius=nms)
         print(f"\n== {label}")
         if not args.no_castle:
             names = sorted({n for _, a, b in pairs for n in (a, b)})
