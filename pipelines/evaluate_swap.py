@@ -23,7 +23,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import evaluate_validation as ev  # noqa: E402
 
-import plloc  # noqa: E402
 from plloc.image import to_float_rgb  # noqa: E402
 from plloc.models.upal import dkd  # noqa: E402
 
@@ -37,19 +36,18 @@ def main() -> None:
     ap.add_argument("--resize", type=int, default=1024)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     args = ap.parse_args()
-    args.weights = None if args.weights == "embedded" else args.weights
     if not ev.CASTLE.is_dir():
         sys.exit(f"castle-P19 not found at {ev.CASTLE} (../shared/data/validation).")
-    weights = {"S": args.weights, "T16": ev.SHARED / "teachers" / "aliked-n16.pth"}
-    weights["T32"] = ev.SHARED / "teachers" / "aliked-n32.pth"
+    weights = {
+        "S": args.weights,
+        "T16": ev.SHARED / "teachers" / "aliked-n16.pth",
+        "T32": ev.SHARED / "teachers" / "aliked-n32.pth",
+    }
     combos = list(COMBOS)
     if args.other is not None:
         weights["O"] = args.other
         combos += [("O", "O"), ("S", "O"), ("O", "S")]
-    try:  # load_model names a missing or unreadable weights file
-        models = {k: plloc.load_model(w) for k, w in weights.items()}
-    except (FileNotFoundError, ValueError) as exc:
-        sys.exit(f"{exc} Check --weights / --other.")
+    models = {k: ev.load_or_exit(w, "--weights / --other") for k, w in weights.items()}
     rec = pycolmap.Reconstruction(str(ev.CASTLE / "sparse_gt"))
     pairs = ev.castle_pairs(rec, [1, 2, 3, 4])
     names = sorted({n for _, a, b in pairs for n in (a, b)})

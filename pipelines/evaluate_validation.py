@@ -52,6 +52,15 @@ ROTATIONS = (0, 45, 90, 135, 180)
 SCALES = (0.5, 1.0, 2.0)
 
 
+def load_or_exit(weights, flags: str, **options):
+    """``plloc.load_model`` where ``weights`` may also be "embedded" (the default weights); a
+    missing or unreadable file exits with load_model's own message and the flags to check."""
+    try:
+        return plloc.load_model(None if weights == "embedded" else weights, **options)
+    except (FileNotFoundError, ValueError) as exc:
+        sys.exit(f"{exc} Check {flags}.")
+
+
 def relative_pose_error(R: np.ndarray, t: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:
     """max(rotation angle, angle between translation directions), degrees."""
     cos_r = np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1, 1)
@@ -211,20 +220,18 @@ def main() -> None:
         from plloc import extractor
 
         extractor.dkd = functools.partial(extractor.dkd, temperature=args.temperature)
-    models = {w: (None if w == "embedded" else w) for w in args.weights}
+    models = {w: w for w in args.weights}
     if not args.no_reference:
         models["ALIKED-n16"] = args.reference
-    try:  # every model before any work: load_model names a missing or unreadable weights file
-        loaded = {
-            label: plloc.load_model(
-                w,
-                max_keypoints=args.max_keypoints,
-                nms_radius=None if label == "ALIKED-n16" else args.nms,
-            )
-            for label, w in models.items()
-        }
-    except (FileNotFoundError, ValueError) as exc:
-        sys.exit(f"{exc} Check --weights / --reference.")
+    loaded = {  # every model before any work, so that a bad file is refused at once
+        label: load_or_exit(
+            w,
+            "--weights / --reference",
+            max_keypoints=args.max_keypoints,
+            nms_radius=None if label == "ALIKED-n16" else args.nms,
+        )
+        for label, w in models.items()
+    }
     rec = pycolmap.Reconstruction(str(CASTLE / "sparse_gt"))
     pairs = castle_pairs(rec, args.gaps)
     syn = [] if args.no_synthetic else synthetic_pairs(TrainConfig.from_file(args.config))
