@@ -3,7 +3,7 @@ warps of held-out training images over the full range of rotation, scale and per
 
     python pipelines/evaluate_validation.py [--weights A.pt B.pt ...] [--no-reference]
         [--resize 1024] [--max-keypoints 2048] [--gaps 1 2 3 4] [--nms R] [--temperature T]
-        [--no-castle] [--no-synthetic]
+        [--pose-seeds N] [--no-castle] [--no-synthetic]
 
 Nothing here is a reported test figure: checkpoints, detection and matching defaults are
 chosen with it, and boat / graf / fountain stay for ``evaluate_features.py`` and the
@@ -15,7 +15,9 @@ baseline); mutual-NN matches of the model at ``--resize`` px, in full-resolution
 * epipolar precision: share of matches with Sampson distance < 1 / 3 px under the GT
   cameras;
 * relative-pose AUC at 5 / 10 / 20 deg of max(rotation error, translation-direction
-  error), PoseLib's essential-matrix LO-RANSAC (1 px) with the GT intrinsics;
+  error), PoseLib's essential-matrix LO-RANSAC (1 px) with the GT intrinsics (RANSAC seed
+  0; ``--pose-seeds N`` pools seeds 0 .. N-1, which separates a model's AUC from RANSAC's
+  own randomness);
 * keypoint error: median Sampson distance of the matches under 3 px (how precisely
   keypoints are placed).
 Synthetic: each held-out image of the training config (never trained on) is warped by
@@ -73,7 +75,11 @@ def castle_pairs(rec: pycolmap.Reconstruction, gaps: list[int]) -> list[tuple[in
     return [(g, names[i], names[i + g]) for g in gaps for i in range(len(names) - g)]
 
 
-def castle_metrics(feats: dict, rec: pycolmap.Reconstruction, pairs) -> dict:
+def castle_metrics(feats: dict, rec: pycolmap.Reconstruction, pairs, pose_seeds: int = 1) -> dict:
+    """Per gap: matches, precision, keypoint errors and the pose error of each pair. With
+    ``pose_seeds`` > 1 each pair's relative pose is estimated once per RANSAC seed 0 ..
+    pose_seeds - 1 and contributes every error, so that the AUC averages over RANSAC's own
+    randomness (seed 0 alone = the figures of earlier runs)."""
     import poselib
 
     by_name = {im.name: im for im in rec.images.values()}
@@ -88,19 +94,24 @@ def castle_metrics(feats: dict, rec: pycolmap.Reconstruction, pairs) -> dict:
         P0, P1 = pose_matrix(ia), pose_matrix(ib)
         R_gt = P1[:, :3] @ P0[:, :3].T
         t_gt = P1[:, 3] - R_gt @ P0[:, 3]
-        perr = 180.0
+        perr = [180.0] * pose_seeds
         if len(m) >= 5:
             cams = [_camera(rec.cameras[im.camera_id]) for im in (ia, ib)]
-            pose, _ = poselib.estimate_relative_pose(
-                x0.astype(np.float64), x1.astype(np.float64), cams[0], cams[1], {"max_epipolar_error": 1.0}
-            )
-            perr = relative_pose_error(np.asarray(pose.R), np.asarray(pose.t), R_gt, t_gt)
+            for seed in range(pose_seeds):
+                pose, _ = poselib.estimate_relative_pose(
+                    x0.astype(np.float64),
+                    x1.astype(np.float64),
+                    cams[0],
+                    cams[1],
+                    {"max_epipolar_error": 1.0, "seed": seed},
+                )
+                perr[seed] = relative_pose_error(np.asarray(pose.R), np.asarray(pose.t), R_gt, t_gt)
         row = out.setdefault(g, {"n": [], "p1": [], "p3": [], "kerr": [], "pose": []})
         row["n"].append(len(m))
         row["p1"].append(float((err < 1).mean()) if len(err) else 0.0)
         row["p3"].append(float((err < 3).mean()) if len(err) else 0.0)
         row["kerr"].extend(err[err < 3].tolist())
-        row["pose"].append(perr)
+        row["pose"].extend(perr)
     return out
 
 
@@ -206,9 +217,17 @@ def main() -> None:
         default=None,
         help="DKD soft-argmax temperature of every model, the reference too (extraction: 0.1)",
     )
+    ap.add_argument(
+        "--pose-seeds",
+        type=int,
+        default=1,
+        help="castle pose AUC over this many RANSAC seeds per pair (1 = seed 0, the earlier figures)",
+    )
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-castle", action="store_true")
     args = ap.parse_args()
+    if args.pose_seeds < 1:
+        sys.exit(f"--pose-seeds must be >= 1, got {args.pose_seeds}.")
     if not CASTLE.is_dir():
         sys.exit(f"castle-P19 not found at {CASTLE} (../shared/data/validation).")
 
@@ -248,7 +267,7 @@ def main() -> None:
             for n in names:
                 img = cv2.cvtColor(cv2.imread(str(CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
                 feats[n] = model.extract(img, resize=args.resize)
-            s = summarise_castle(castle_metrics(feats, rec, pairs))
+            s = summarise_castle(castle_metrics(feats, rec, pairs, args.pose_seeds))
             print(f"  castle {'':<8}{'MNN':>7}{'prec@1':>8}{'prec@3':>8}{'kp err':>8} | pose AUC@5/10/20")
             for k, r in s.items():
                 print(
