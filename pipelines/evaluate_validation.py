@@ -97,13 +97,10 @@ def castle_metrics(feats: dict, rec: pycolmap.Reconstruction, pairs, pose_seeds:
         perr = [180.0] * pose_seeds
         if len(m) >= 5:
             cams = [_camera(rec.cameras[im.camera_id]) for im in (ia, ib)]
+            y0, y1 = x0.astype(np.float64), x1.astype(np.float64)
             for seed in range(pose_seeds):
                 pose, _ = poselib.estimate_relative_pose(
-                    x0.astype(np.float64),
-                    x1.astype(np.float64),
-                    cams[0],
-                    cams[1],
-                    {"max_epipolar_error": 1.0, "seed": seed},
+                    y0, y1, cams[0], cams[1], {"max_epipolar_error": 1.0, "seed": seed}
                 )
                 perr[seed] = relative_pose_error(np.asarray(pose.R), np.asarray(pose.t), R_gt, t_gt)
         row = out.setdefault(g, {"n": [], "p1": [], "p3": [], "kerr": [], "pose": []})
