@@ -3,7 +3,7 @@ warps of held-out training images over the full range of rotation, scale and per
 
     python pipelines/evaluate_validation.py [--weights A.pt B.pt ...] [--no-reference]
         [--resize 1024] [--max-keypoints 2048] [--gaps 1 2 3 4] [--nms R] [--temperature T]
-        [--pose-seeds N] [--no-castle] [--no-synthetic]
+        [--pose-seeds N] [--no-castle] [--no-synthetic] [--eth3d]
 
 Nothing here is a reported test figure: checkpoints, detection and matching defaults are
 chosen with it, and boat / graf / fountain stay for ``evaluate_features.py`` and the
@@ -26,6 +26,12 @@ mutual-NN MMA@3 px, homography AUC at 1 / 3 / 5 px (corner error), the median er
 the correct matches, and the line repeatability at 3 px with its localization error
 (``plloc.evaluation.line_repeatability``, the protocol of ``evaluate_features.py``): a model
 whose whole network was retrained changes the lines too.
+``--eth3d`` adds plloc's synthetic ETH3D-style scene (exact geometry, the scene of
+``tests/test_mapping.py``): known-pose triangulation with the model at 1024 keypoints, its 3D
+points, line tracks of 3+ views, and the share of points within 1 / 2 cm of the scan (the
+test's bar: 95 % at 2 cm); not for the ALIKED-n16 reference, which has no distance field. A
+placement that makes two views agree is not always one on the true point (model card,
+stage 14); this checks the latter.
 """
 
 from __future__ import annotations
@@ -183,6 +189,28 @@ def _visible(pts: np.ndarray, H: np.ndarray, size: tuple[int, int]) -> np.ndarra
     return (q[:, 0] >= 0) & (q[:, 0] <= size[0]) & (q[:, 1] >= 0) & (q[:, 1] <= size[1])
 
 
+def eth3d_metrics(model, root: Path) -> dict:
+    """Known-pose triangulation of the synthetic ETH3D-style scene under ``root`` (written
+    once per run) with ``model``: points, line tracks of 3+ views, accuracy at 1 / 2 cm."""
+    import tempfile
+
+    from plloc.datasets.eth3d import accuracy_completeness, scan_points, scene_paths
+    from plloc.mapping.triangulation import triangulate_scene
+
+    images, ref = scene_paths(root, "synthetic")
+    with tempfile.TemporaryDirectory() as out:
+        res = triangulate_scene(images, ref, Path(out), model=model)
+    s = res.summary()
+    pts = np.array([p.xyz for p in res.reconstruction.points3D.values()]).reshape(-1, 3)
+    ac = accuracy_completeness(pts, scan_points(root, "synthetic"))
+    return {
+        "points": s["points3D"],
+        "lines": s["line_tracks_3plus_views"],
+        "acc@1cm": ac["accuracy@1cm"],
+        "acc@2cm": ac["accuracy@2cm"],
+    }
+
+
 def summarise_castle(res: dict) -> dict:
     allv = {k: sum((r[k] for r in res.values()), []) for k in ("n", "p1", "p3", "kerr", "pose")}
     rows = {f"gap {g}": r for g, r in sorted(res.items())} | {"all": allv}
@@ -222,6 +250,7 @@ def main() -> None:
     )
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-castle", action="store_true")
+    ap.add_argument("--eth3d", action="store_true", help="also triangulate the synthetic ETH3D-style scene")
     args = ap.parse_args()
     if args.pose_seeds < 1:
         sys.exit(f"--pose-seeds must be >= 1, got {args.pose_seeds}.")
@@ -251,6 +280,14 @@ def main() -> None:
     rec = pycolmap.Reconstruction(str(CASTLE / "sparse_gt"))
     pairs = castle_pairs(rec, args.gaps)
     syn = [] if args.no_synthetic else synthetic_pairs(TrainConfig.from_file(args.config))
+    eth3d = None
+    if args.eth3d:
+        import tempfile
+
+        from plloc.synthetic import write_eth3d
+
+        eth3d = Path(tempfile.mkdtemp(prefix="plloc_val_eth3d_"))
+        write_eth3d(eth3d, n_images=8, n_scan=500_000)
     print(
         f"castle-P19: {len(pairs)} pairs (gaps {args.gaps}) at {args.resize} px, "
         f"{args.max_keypoints} keypoints; synthetic: {len(syn)} held-out pairs"
@@ -283,7 +320,19 @@ def main() -> None:
                     + " / ".join(f"{x:.3f}" for x in auc)
                     + f" | {np.mean(r['lrep']):>10.3f}{lloc:>5.2f}"
                 )
+        if eth3d is not None and label != "ALIKED-n16":  # (no distance field: no plloc lines)
+            e = eth3d_metrics(
+                load_or_exit(models[label], "--weights", max_keypoints=1024, nms_radius=args.nms), eth3d
+            )
+            print(
+                f"  eth3d  points {e['points']}, line tracks {e['lines']}, "
+                f"accuracy @1 / 2 cm {e['acc@1cm']:.1f} / {e['acc@2cm']:.1f} %"
+            )
         print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if eth3d is not None:
+        import shutil
+
+        shutil.rmtree(eth3d, ignore_errors=True)
 
 
 if __name__ == "__main__":
