@@ -282,11 +282,14 @@ def main() -> None:
     syn = [] if args.no_synthetic else synthetic_pairs(TrainConfig.from_file(args.config))
     eth3d = None
     if args.eth3d:
+        import atexit
+        import shutil
         import tempfile
 
         from plloc.synthetic import write_eth3d
 
         eth3d = Path(tempfile.mkdtemp(prefix="plloc_val_eth3d_"))
+        atexit.register(shutil.rmtree, eth3d, True)  # also after an error or Ctrl-C
         write_eth3d(eth3d, n_images=8, n_scan=500_000)
     print(
         f"castle-P19: {len(pairs)} pairs (gaps {args.gaps}) at {args.resize} px, "
@@ -329,10 +332,6 @@ def main() -> None:
                 f"accuracy @1 / 2 cm {e['acc@1cm']:.1f} / {e['acc@2cm']:.1f} %"
             )
         print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
-    if eth3d is not None:
-        import shutil
-
-        shutil.rmtree(eth3d, ignore_errors=True)
 
 
 if __name__ == "__main__":
