@@ -152,7 +152,8 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     s = res.summary()
     # (the messages show the figures: this test failed once in a full local run, 2026-12-17,
     # on an assertion without a message, and passed in every rerun, with 992 points, 23 line
-    # tracks, 96.3 % and 0.99 each time)
+    # tracks, 96.3 % and 0.99 each time; the stage-5 weights, 2026-12-18: 963 points, 23 line
+    # tracks, 95.5 % in every run, with 1 or 2 threads)
     assert s["points3D"] > 500 and s["median_reprojection_error"] < 1.0, s
     assert s["line_tracks_3plus_views"] >= 20 and s["median_line_reprojection_error"] < 1.5, s
     pts = np.array([p.xyz for p in res.reconstruction.points3D.values()])
