@@ -433,3 +433,56 @@ def test_shipped_training_configs_load_and_point_at_the_project_layout():
         if conf.init:
             assert Path(conf.init).is_relative_to(runs) or Path(conf.init) == shipped, (path.name, conf.init)
         conf.check()  # the option values the trainer checks before loading anything
+
+
+def test_reliability_term(tiny_setup):
+    """``w_rel``: a keypoint's target is 1 when its descriptor's nearest neighbour in the other
+    warp is its GT projection's keypoint, 0 when it is another one; keypoints projected out of
+    the other crop are not scored; the term is logged and reaches the score head."""
+    from plloc.train.trainer import pair_similarity, reliability_targets
+
+    k0 = torch.tensor([[10.0, 10.0], [20.0, 20.0], [30.0, 30.0], [60.0, 5.0]])
+    H = torch.tensor([[1.0, 0.0, 5.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # x + 5 px
+    k1 = torch.tensor([[15.5, 10.0], [25.0, 20.0], [35.0, 30.0]])
+    d1 = torch.eye(3, 8)
+    d0 = torch.stack([d1[0], d1[2], d1[2], d1[1]])  # the second keypoint matches the wrong one
+    t, inside = reliability_targets(k0, d0, k1, d1, H, 64, 3.0)
+    assert t.tolist() == [1.0, 0.0, 1.0, 0.0] and inside.tolist() == [True, True, True, False]
+    t, _ = reliability_targets(k0, d0, k1, d1, H, 64, 0.4)  # 0.5 px off is beyond 0.4 px
+    assert t.tolist() == [0.0, 0.0, 1.0, 0.0]
+    c, sn = float(np.cos(np.radians(40))), float(np.sin(np.radians(40)))  # 40 deg, 2x about the centre
+    R = torch.tensor([[2 * c, -2 * sn, 0.0], [2 * sn, 2 * c, 0.0], [0.0, 0.0, 1.0]])
+    T = torch.tensor([[1.0, 0.0, 32.0], [0.0, 1.0, 32.0], [0.0, 0.0, 1.0]])
+    angle, scale = pair_similarity(T @ R @ torch.linalg.inv(T), 64)
+    assert angle == pytest.approx(40, abs=1e-3) and scale == pytest.approx(2, abs=1e-4)
+    assert pair_similarity(H, 64) == pytest.approx((0.0, 1.0))
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"w_rel": 1.0, "out": "run/rel", "desc_keypoints": 64, "max_rotation": 0.1, "scale_std": 0.05})
+    tiny_setup.write_text(json.dumps(raw))
+    trainer = Trainer(TrainConfig.from_file(tiny_setup))
+    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params, pairs=True))
+    losses = trainer.losses(batch)
+    assert torch.isfinite(losses["rel"]) and losses["rel"] > 0 and 0 <= losses["rel_ok"] <= 1
+    losses["rel"].backward()
+    head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
+    assert head.grad is not None and head.grad.abs().sum() > 0
+    raw.update({"rel_max_scale": 0.5, "out": "run/rel2"})
+    tiny_setup.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match="rel_max_scale"):
+        Trainer(TrainConfig.from_file(tiny_setup))
+
+
+def test_training_log_keeps_its_columns(tmp_path):
+    """A loss term that only some steps have (a warp pair filtered out, no reprojection pair
+    in range) gets its own column; earlier rows are rewritten under the wider header."""
+    import csv
+
+    from plloc.train.trainer import _append_csv
+
+    log = tmp_path / "log.csv"
+    _append_csv(log, {"step": 1, "heat": 1.0, "sec": 0.5})
+    _append_csv(log, {"step": 2, "heat": 2.0, "rel": 3.0, "sec": 0.6})
+    _append_csv(log, {"step": 3, "heat": 4.0, "sec": 0.7})
+    rows = list(csv.DictReader(log.open()))
+    assert [r["step"] for r in rows] == ["1", "2", "3"] and [r["sec"] for r in rows] == ["0.5", "0.6", "0.7"]
+    assert [r["rel"] for r in rows] == ["", "3.0", ""] and not log.with_suffix(".tmp").exists()

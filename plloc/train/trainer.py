@@ -14,7 +14,9 @@ descriptors (``w_desc_nce``) and ALIKED's keypoint reprojection term (``w_reproj
 soft-argmax keypoints of one warp, mapped into the other, should land on that warp's
 keypoints), both on batches of warp pairs; keypoint placement (``w_kp``: in the windows of
 the teacher's NMS maxima the student's soft-argmax should give the teacher's sub-pixel
-keypoints); and a feature hint (``w_feat``, FitNets-style):
+keypoints); keypoint reliability (``w_rel``, R2D2-like: the score at a keypoint should say
+whether its descriptor finds the right keypoint in the other warp); and a feature hint
+(``w_feat``, FitNets-style):
 a 1x1 adapter of the student's Fn should give ``feat_teacher``'s Fn (per-pixel cosine), so
 the encoder learns what the teacher's score head reads, not only its output. The adapter
 lives in the trainer (its checkpoints' ``train_state``), never in the exported model.
@@ -95,6 +97,16 @@ class TrainConfig:
     # keypoint reprojection (ALIKED): mutual nearest keypoints within reproj_max_dist px
     w_reproj: float = 0.0
     reproj_max_dist: float = 3.0
+    # keypoint reliability (beyond the paper, R2D2-like): the score at each keypoint of one warp
+    # (its NMS cell) should say whether its descriptor's nearest neighbour among the other
+    # warp's keypoints is the right one (within rel_max_dist px of its GT projection); BCE
+    # only on warp pairs whose relative rotation (deg) and scale at the crop centre are within
+    # rel_max_rotation and 1 / rel_max_scale .. rel_max_scale: the descriptors are not invariant
+    # beyond that, and every keypoint would be "unreliable"
+    w_rel: float = 0.0
+    rel_max_dist: float = 3.0
+    rel_max_rotation: float = 30.0
+    rel_max_scale: float = 1.5
     # keypoint placement (beyond the paper): the student's soft-argmax in the windows of the
     # teacher's top desc_keypoints NMS maxima should land on the teacher's sub-pixel keypoints
     w_kp: float = 0.0
@@ -162,6 +174,8 @@ class TrainConfig:
         check_choice(self.crop_aspect, ("output", "source"), "crop_aspect")
         check_choice(self.desc_loss, ("l1", "cos"), "desc_loss")
         check_choice(self.image_weighting, ("uniform", "long_lines"), "image_weighting")
+        if self.rel_max_scale < 1:
+            raise ValueError(f"rel_max_scale must be >= 1 (a ratio and its inverse): {self.rel_max_scale}.")
         if self.w_feat > 0 and self.feat_teacher is None:
             raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
 
@@ -253,6 +267,37 @@ def reprojection_loss(
     e01 = (p01[i] - k1[j]).norm(dim=1)
     e10 = (p10[j] - k0[i]).norm(dim=1)
     return 0.5 * (e01.mean() + e10.mean())
+
+
+def reliability_targets(
+    k0: torch.Tensor,
+    d0: torch.Tensor,
+    k1: torch.Tensor,
+    d1: torch.Tensor,
+    H: torch.Tensor,
+    size: int,
+    max_dist: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """For each keypoint of warp 0 (k0 N x 2, descriptors d0 N x D, L2-normalised): 1.0
+    when the nearest neighbour of its descriptor among warp 1's (k1, d1) lies within
+    ``max_dist`` px of its projection H k0, else 0.0; and the mask of the keypoints whose
+    projection falls inside the other crop (``size`` px square; only they are scored)."""
+    proj = warp_torch(H, k0)
+    inside = ((proj >= 0) & (proj <= size - 1)).all(1)
+    if len(k1) == 0:
+        return torch.zeros(len(k0), device=k0.device), inside
+    nn = (d0 @ d1.T).argmax(1)
+    ok = (k1[nn] - proj).norm(dim=1) < max_dist
+    return ok.float(), inside
+
+
+def pair_similarity(H: torch.Tensor, size: int) -> tuple[float, float]:
+    """Rotation (deg) and scale of the homography H (crop 0 -> crop 1) at the centre of a
+    ``size`` px crop: how an 8 px step along x there is mapped."""
+    c = size / 2
+    p = warp_torch(H, H.new_tensor([[c, c], [c + 8.0, c]]))
+    v = p[1] - p[0]
+    return math.degrees(math.atan2(float(v[1]), float(v[0]))), float(v.norm()) / 8.0
 
 
 def _load_teacher(path: str, device: torch.device) -> UPAL:
@@ -458,7 +503,7 @@ class Trainer:
         target, tfn, hint = self._teacher_targets(image)
         with _autocast(self.device, conf.precision):
             out = self.net.forward_dense(image)
-            descs, tdescs, keypoints, soft = [], [], [], []
+            descs, tdescs, keypoints, soft, cells, rel_descs = [], [], [], [], [], []
             for b in range(image.shape[0]):
                 if conf.w_reproj > 0:  # soft-argmax positions keep their gradient
                     kp_soft, _, _ = dkd(out.heatmap[b].float(), conf.desc_keypoints, conf.nms_radius)
@@ -467,6 +512,10 @@ class Trainer:
                 else:
                     kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
                 keypoints.append(kpts.detach().float())
+                if conf.w_rel > 0:  # what the reliability term needs: NMS cells and descriptors
+                    cells.append(nms_cells(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius))
+                    with torch.no_grad():
+                        rel_descs.append(self.net.descriptor_branch(out.features[b], kpts).float())
                 if conf.w_desc > 0 or conf.w_desc_nce > 0:
                     descs.append(self.net.descriptor_branch(out.features[b], kpts))
                 if conf.w_desc > 0:
@@ -534,6 +583,34 @@ class Trainer:
                 rp = torch.stack(terms).mean()
                 out_losses["total"] = out_losses["total"] + conf.w_reproj * rp
                 out_losses["reproj"] = rp
+        if conf.w_rel > 0 and "H" in batch:
+            scores, targets = [], []
+            for k in range(0, image.shape[0] - 1, 2):
+                H = batch["H"][k // 2].to(torch.float32)
+                angle, scale = pair_similarity(H, image.shape[-1])
+                s_max = conf.rel_max_scale
+                if abs(angle) > conf.rel_max_rotation or not 1 / s_max <= scale <= s_max:
+                    continue
+                for a, b, Hab in ((k, k + 1, H), (k + 1, k, torch.linalg.inv(H))):
+                    t, inside = reliability_targets(
+                        keypoints[a],
+                        rel_descs[a],
+                        keypoints[b],
+                        rel_descs[b],
+                        Hab,
+                        image.shape[-1],
+                        conf.rel_max_dist,
+                    )
+                    rows, cols = cells[a]
+                    scores.append(out.heatmap[a, 0, rows, cols].float()[inside])
+                    targets.append(t[inside])
+            s_all = torch.cat(scores) if scores else out.heatmap.new_zeros(0)
+            t_all = torch.cat(targets) if targets else s_all
+            if len(s_all):
+                rel = F.binary_cross_entropy(s_all.clamp(1e-6, 1 - 1e-6), t_all)
+                out_losses["total"] = out_losses["total"] + conf.w_rel * rel
+                out_losses["rel"] = rel
+                out_losses["rel_ok"] = t_all.mean().detach()
         return out_losses
 
     @torch.no_grad()
@@ -625,7 +702,7 @@ class Trainer:
                     conf.batch_size,
                     conf.crop,
                     self.params,
-                    pairs=conf.w_desc_nce > 0 or conf.w_reproj > 0,
+                    pairs=conf.w_desc_nce > 0 or conf.w_reproj > 0 or conf.w_rel > 0,
                 )
             )
             t0 = time.time()
@@ -674,9 +751,29 @@ class Trainer:
 
 
 def _append_csv(path: Path, row: dict) -> None:
+    """Append ``row`` under the file's header; a key the header lacks (a loss term that a step
+    had and the first step did not) extends it, and the rows written so far are rewritten under
+    the new header (temp file + rename), so every value stays in its own column."""
+    fields = list(row)
+    if path.is_file():
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            header = list(reader.fieldnames or [])
+            extra = [k for k in fields if k not in header]
+            old_rows = list(reader) if extra else None
+        if extra:
+            header += extra
+            tmp = path.with_suffix(".tmp")
+            with open(tmp, "w", newline="") as f:
+                # (extrasaction: a row that an older plloc wrote past its header is cut to it)
+                w = csv.DictWriter(f, fieldnames=header, restval="", extrasaction="ignore")
+                w.writeheader()
+                w.writerows(old_rows)
+            os.replace(tmp, path)
+        fields = header
     new = not path.is_file()
     with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
+        w = csv.DictWriter(f, fieldnames=fields, restval="")
         if new:
             w.writeheader()
         w.writerow(row)
