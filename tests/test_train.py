@@ -466,10 +466,15 @@ def test_reliability_term(tiny_setup):
     losses["rel"].backward()
     head = trainer.net.keypoint_and_junction_branch.score_head[-1].weight
     assert head.grad is not None and head.grad.abs().sum() > 0
-    raw.update({"rel_max_scale": 0.5, "out": "run/rel2"})
-    tiny_setup.write_text(json.dumps(raw))
-    with pytest.raises(ValueError, match="rel_max_scale"):
-        Trainer(TrainConfig.from_file(tiny_setup))
+    for key, bad in (
+        ("rel_max_scale", 0.5),
+        ("rel_max_rotation", -1.0),
+        ("rel_max_dist", -1.0),
+        ("w_rel", -1.0),
+    ):
+        tiny_setup.write_text(json.dumps({**raw, key: bad, "out": "run/rel2"}))
+        with pytest.raises(ValueError, match=key):
+            Trainer(TrainConfig.from_file(tiny_setup))
 
 
 def test_training_log_keeps_its_columns(tmp_path):

@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..config import check_choice, config_from_dict
+from ..config import check_choice, check_range, config_from_dict
 from ..evaluation import point_errors
 from ..io import digest
 from ..matching import match_points
@@ -174,8 +174,10 @@ class TrainConfig:
         check_choice(self.crop_aspect, ("output", "source"), "crop_aspect")
         check_choice(self.desc_loss, ("l1", "cos"), "desc_loss")
         check_choice(self.image_weighting, ("uniform", "long_lines"), "image_weighting")
-        if self.rel_max_scale < 1:
-            raise ValueError(f"rel_max_scale must be >= 1 (a ratio and its inverse): {self.rel_max_scale}.")
+        check_range(self.w_rel, "w_rel", 0.0)
+        check_range(self.rel_max_dist, "rel_max_dist", 0.0)
+        check_range(self.rel_max_rotation, "rel_max_rotation", 0.0, 180.0)
+        check_range(self.rel_max_scale, "rel_max_scale", 1.0)  # a ratio and its inverse
         if self.w_feat > 0 and self.feat_teacher is None:
             raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
 
