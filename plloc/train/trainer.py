@@ -514,12 +514,15 @@ class Trainer:
                 else:
                     kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
                 keypoints.append(kpts.detach().float())
-                if conf.w_rel > 0:  # what the reliability term needs: NMS cells and descriptors
-                    cells.append(nms_cells(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius))
-                    with torch.no_grad():
-                        rel_descs.append(self.net.descriptor_branch(out.features[b], kpts).float())
                 if conf.w_desc > 0 or conf.w_desc_nce > 0:
                     descs.append(self.net.descriptor_branch(out.features[b], kpts))
+                if conf.w_rel > 0:  # what the reliability term needs: NMS cells and descriptors
+                    cells.append(nms_cells(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius))
+                    if descs:  # the descriptor terms' own, detached
+                        rel_descs.append(descs[b].detach().float())
+                    else:
+                        with torch.no_grad():
+                            rel_descs.append(self.net.descriptor_branch(out.features[b], kpts).float())
                 if conf.w_desc > 0:
                     with torch.no_grad():
                         tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
