@@ -1,12 +1,15 @@
 """The OpenCV RootSIFT reference pipeline used by the mapping/localization benchmarks.
 
 SIFT (cv2.SIFT_create(n)), RootSIFT descriptors, mutual NN + ratio 0.8, verification
-against known poses (Sampson < 4 px), pycolmap triangulation; absolute pose with
+against known poses (Sampson < 4 px), pycolmap triangulation with plloc's adaptive
+observation filter (as ``plloc triangulate``'s default; ``adaptive=False``: COLMAP's fixed
+4 px); absolute pose with
 pycolmap.estimate_and_refine_absolute_pose. Keypoints are converted to COLMAP pixels.
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import cv2
@@ -20,6 +23,7 @@ from plloc.mapping.colmap import (
     triangulate,
     write_two_view,
 )
+from plloc.mapping.triangulation import adaptive_reproj_limit
 from plloc.matching import match_points
 
 
@@ -37,10 +41,18 @@ def mnn_ratio(d0: np.ndarray, d1: np.ndarray, ratio: float = 0.8, candidates=Non
 
 
 def triangulate_rootsift(
-    rec: pycolmap.Reconstruction, image_dir: Path, pairs, out: Path, feats: dict, guided: bool = False
+    rec: pycolmap.Reconstruction,
+    image_dir: Path,
+    pairs,
+    out: Path,
+    feats: dict,
+    guided: bool = False,
+    adaptive: bool = True,
 ):
     """guided: match among the candidates within 4 px Sampson distance of the known poses
-    (what ``plloc triangulate --guided`` does) instead of over all keypoints."""
+    (what ``plloc triangulate --guided`` does) instead of over all keypoints; adaptive: the
+    second pass of ``plloc triangulate`` (``TriangulationConfig.adaptive_limit``; SIFT runs
+    at full resolution, so the floor is 2 px)."""
     by_name = {im.name: im for im in rec.images.values()}
     out.mkdir(parents=True, exist_ok=True)
     db = create_database(out / "database.db", rec)
@@ -53,7 +65,12 @@ def triangulate_rootsift(
         inl = sampson_error(F, feats[a][0][m[:, 0]], feats[b][0][m[:, 1]]) <= 4.0
         write_two_view(db, by_name[a].image_id, by_name[b].image_id, m, inl)
     db.close()
-    return triangulate(rec, out / "database.db", image_dir, out / "model")
+    tri = triangulate(rec, out / "database.db", image_dir, out / "model")
+    limit = adaptive_reproj_limit(tri, 4.0) if adaptive else 4.0
+    if limit < 4.0:
+        shutil.rmtree(out / "model")
+        tri = triangulate(rec, out / "database.db", image_dir, out / "model", 4.0, 1.5, limit)
+    return tri
 
 
 def localize_rootsift(

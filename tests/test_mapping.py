@@ -153,9 +153,11 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     # (the messages show the figures: this test failed once in a full local run, 2026-12-17,
     # on an assertion without a message, and passed in every rerun, with 992 points, 23 line
     # tracks, 96.3 % and 0.99 each time; the stage-5 weights, 2026-12-18: 963 points, 23 line
-    # tracks, 95.5 % in every run, with 1 or 2 threads)
+    # tracks, 95.5 % in every run, with 1 or 2 threads; with the adaptive observation filter,
+    # 2026-12-19: 930 points, 23 line tracks, 97.6 %)
     assert s["points3D"] > 500 and s["median_reprojection_error"] < 1.0, s
     assert s["line_tracks_3plus_views"] >= 20 and s["median_line_reprojection_error"] < 1.5, s
+    assert 2.0 <= res.reproj_limit < 4.0, res.reproj_limit  # exact poses: the adaptive limit tightens
     pts = np.array([p.xyz for p in res.reconstruction.points3D.values()])
     ac = accuracy_completeness(pts, scan_points(tmp_path / "eth3d", "synthetic"))
     assert ac["accuracy@2cm"] >= 95, (ac, s)  # the issue's bar on the synthetic ETH3D-style scene
@@ -173,7 +175,10 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
 
     calls = []
     real = tm.triangulate
-    monkeypatch.setattr(tm, "triangulate", lambda *a, **k: calls.append(1) or real(*a, **k))
+    # (one entry per build: its first COLMAP pass; the adaptive second one passes a filter limit)
+    monkeypatch.setattr(
+        tm, "triangulate", lambda *a, **k: calls.extend([1] if len(a) < 7 else []) or real(*a, **k)
+    )
     map_json = (tmp_path / "out" / "map.json").read_bytes()
     again = triangulate_scene(images, ref, tmp_path / "out", model=model)
     assert calls == [], calls
@@ -236,6 +241,45 @@ def similarity_residual(A: np.ndarray, B: np.ndarray) -> float:
     R = U @ D @ Vt
     s = np.trace(np.diag(S) @ D) / (Ac**2).sum()
     return float(np.linalg.norm(s * Ac @ R.T + mb - B, axis=1).max())
+
+
+def test_adaptive_reprojection_limit(tmp_path):
+    """3x the median point error of the first pass, floored at 2 px of the network's input
+    (scaled to image pixels by what the features file says the network saw), capped by the
+    user's limit; a file plloc did not extract (no extractor options) counts as scale 1."""
+    from types import SimpleNamespace
+
+    import h5py
+
+    from plloc.io import write_features, write_header
+    from plloc.mapping.triangulation import adaptive_reproj_limit, network_scale
+    from plloc.types import Features
+
+    def rec(errors):
+        return SimpleNamespace(points3D={k: SimpleNamespace(error=e) for k, e in enumerate(errors)})
+
+    assert adaptive_reproj_limit(rec([0.2, 0.3, 0.4]), 4.0) == 2.0  # exact poses: the floor
+    assert adaptive_reproj_limit(rec([0.8, 0.9, 1.0]), 4.0) == pytest.approx(2.7)  # between
+    assert adaptive_reproj_limit(rec([1.5, 2.0]), 4.0) == 4.0  # noisy poses: the user's limit
+    assert adaptive_reproj_limit(rec([0.2, 0.3]), 4.0, scale=1.5) == 3.0  # network at 2/3 size
+    assert adaptive_reproj_limit(rec([0.2]), 1.0) == 1.0  # never above the user's limit
+    assert adaptive_reproj_limit(rec([]), 4.0) == 4.0
+    f = Features(
+        np.zeros((1, 2), np.float32), np.ones(1, np.float32), np.ones((1, 8), np.float32) / np.sqrt(8),
+        np.zeros((0, 2, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 2, 8), np.float32),
+        (1536, 1024),
+    )  # fmt: skip
+    for name, ext, expected in [
+        ("resized.h5", {"resize": 1024, "max_side": 4096}, 1.5),
+        ("full.h5", {"resize": None, "max_side": 4096}, 1.0),
+        ("capped.h5", {"resize": None, "max_side": 768}, 2.0),
+        ("hloc.h5", None, 1.0),
+        ("enlarged.h5", {"resize": 2048, "max_side": 4096}, 1.0),  # upscaled: no finer limit
+    ]:
+        with h5py.File(tmp_path / name, "w") as h5:
+            write_header(h5, {"stage": "features"} | ({"extractor": ext} if ext else {}))
+            write_features(h5, "a.png", f)
+        assert network_scale(tmp_path / name, ["a.png", "missing.png"]) == expected, name
 
 
 def test_download_resumes_and_extracts(tmp_path):

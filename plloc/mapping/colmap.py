@@ -207,11 +207,15 @@ def triangulate(
     output: str | Path,
     max_reproj_error: float = 4.0,
     min_angle: float = 1.5,
+    filter_max_reproj_error: float | None = None,
 ) -> pycolmap.Reconstruction:
-    """pycolmap.triangulate_points on a copy of the model (known poses, intrinsics fixed).
+    """pycolmap.triangulate_points with the known poses and intrinsics fixed (the points of
+    ``rec`` are replaced; pycolmap may fill ``rec`` itself and return it).
 
-    max_reproj_error: px, for creating, completing, merging and filtering tracks;
-    min_angle: degrees, the smallest triangulation angle of a kept point.
+    max_reproj_error: px, for completing and merging tracks (and filtering them unless
+    filter_max_reproj_error is given); min_angle: degrees, the smallest triangulation angle
+    of a kept point; filter_max_reproj_error: px, observations with a larger error are
+    removed after each bundle adjustment (default: max_reproj_error).
     """
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
@@ -219,7 +223,9 @@ def triangulate(
     opts.triangulation.complete_max_reproj_error = max_reproj_error
     opts.triangulation.merge_max_reproj_error = max_reproj_error
     opts.triangulation.min_angle = min_angle
-    opts.mapper.filter_max_reproj_error = max_reproj_error
+    opts.mapper.filter_max_reproj_error = (
+        max_reproj_error if filter_max_reproj_error is None else filter_max_reproj_error
+    )
     opts.mapper.filter_min_tri_angle = min_angle
     with quiet_colmap():
         return pycolmap.triangulate_points(rec, str(db_path), str(image_dir), str(output), options=opts)

@@ -65,6 +65,13 @@ class TriangulationConfig:
     max_angle: float = option(90.0, "pairs: largest viewing-direction difference of a pair (deg)")
     max_error: float = option(4.0, "verification: largest Sampson distance under the known poses (px)")
     max_reproj_error: float = option(4.0, "COLMAP: largest reprojection error of a 3D point (px)")
+    adaptive_limit: bool = option(
+        True,
+        "triangulate again with COLMAP's observation filter at 3x the median reprojection error "
+        "of the first pass, not below 2 px at the resolution the network saw, when that is below "
+        "--max-reproj-error (accurate poses: more accurate points; --no-adaptive-limit: one pass "
+        "at --max-reproj-error)",
+    )
     min_angle: float = option(1.5, "COLMAP: smallest triangulation angle of a 3D point (deg)")
     guided: bool = option(
         False,
@@ -77,7 +84,7 @@ class TriangulationConfig:
         check_range(self.num_neighbors, "num_neighbors", 1)
         check_range(self.max_angle, "max_angle", 0.0, 180.0)
         check_range(self.max_error, "max_error", 0.0)
-        check_range(self.max_reproj_error, "max_reproj_error", 0.0)
+        check_range(self.max_reproj_error, "max_reproj_error", 0.1)
         check_range(self.min_angle, "min_angle", 0.0, 90.0)
 
     @classmethod
@@ -96,6 +103,7 @@ class TriangulationResult:
     line_tracks: list = field(default_factory=list)
     line_errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
     outputs: dict = field(default_factory=dict)
+    reproj_limit: float | None = None  # px, the reprojection limit COLMAP triangulated with
 
     def summary(self) -> dict:
         rec = self.reconstruction
@@ -112,7 +120,45 @@ class TriangulationResult:
             if len(self.line_errors)
             else float("nan"),
             "images_without_matches": len(self.unmatched),
-        }
+        } | ({} if self.reproj_limit is None else {"reprojection_limit": self.reproj_limit})
+
+
+# The adaptive reprojection limit (``TriangulationConfig.adaptive_limit``), chosen on validation
+# data only (plloc's synthetic ETH3D-style scenes with seeds 1-5, exact and perturbed reference
+# poses, and castle-P19; README, *Known-pose mapping*): with exact poses a 2 px limit keeps 1-4 %
+# fewer points and raises the accuracy at 2 cm by one point, while reference poses off by 0.1 deg
+# lose ~40 % of their points under it; 3x the median error of a first pass tells the two apart.
+ADAPTIVE_FACTOR = 3.0
+ADAPTIVE_FLOOR = 2.0  # px at the resolution the network saw
+
+
+def network_scale(features: Path, names) -> float:
+    """Median over ``names`` of (original image long side) / (long side the network saw), from
+    the extractor options in the features file's identity (1.0 for features plloc did not
+    extract, e.g. converted from hloc)."""
+    with FeatureFile(features) as ff:
+        ext = ff.identity.get("extractor")
+        if not ext:
+            return 1.0
+        scales = []
+        for n in names:
+            if n not in ff.entries:
+                continue
+            long_side = int(max(ff.h5[n].attrs["image_size"]))
+            seen = ext.get("resize") or min(long_side, ext.get("max_side") or long_side)
+            scales.append(long_side / seen)
+    # an image the network saw enlarged gets no finer limit (upscaling adds no precision)
+    return max(1.0, float(np.median(scales))) if scales else 1.0
+
+
+def adaptive_reproj_limit(rec, max_error: float, scale: float = 1.0) -> float:
+    """The reprojection limit (px) for a second triangulation: ``ADAPTIVE_FACTOR`` x the median
+    reprojection error of the points of ``rec`` (triangulated with ``max_error``), not below
+    ``ADAPTIVE_FLOOR`` x ``scale`` (network pixels -> image pixels) and not above ``max_error``."""
+    errs = [p.error for p in rec.points3D.values()]
+    if not errs:
+        return float(max_error)
+    return float(min(max_error, max(ADAPTIVE_FLOOR * scale, ADAPTIVE_FACTOR * float(np.median(errs)))))
 
 
 def read_pair_matches(names, features: Path, matches: Path, pairs) -> dict[tuple[str, str], object]:
@@ -267,6 +313,7 @@ def write_map_identity(
     inputs: str | None = None,
     outputs: dict[str, Path] | None = None,
     unmatched: list[str] | None = None,
+    reproj_limit: float | None = None,
 ) -> Path:
     """``map.json``: which features (digests), model and lines make this map; with
     ``inputs``, also the digest of what built it and the sha256 of the files written (the
@@ -286,6 +333,7 @@ def write_map_identity(
         record["outputs"] = _output_digests(output, files)
         record["exports"] = {k: Path(p).relative_to(output).as_posix() for k, p in (outputs or {}).items()}
         record["unmatched"] = list(unmatched or [])
+        record["reproj_limit"] = reproj_limit
     tmp = output / "map.json.tmp"
     tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
     os.replace(tmp, output / "map.json")
@@ -315,9 +363,15 @@ def triangulate_scene(
         reference: COLMAP model folder (text or binary), poses ``cam_from_world``.
         output: working folder (caches, ``model/``, lines, exports, ``map.json``).
         model: extractor (default: the embedded model, 2048 keypoints).
-        config: ``TriangulationConfig`` (or its fields as keyword ``options``). Pose-guided
-            matching (``guided``) gives more 3D points (fountain-P11: 1.3x) but also more
-            wrong 2-view points (synthetic scene: accuracy@2cm 96.9 % -> 89.2 %; README,
+        config: ``TriangulationConfig`` (or its fields as keyword ``options``). With
+            ``adaptive_limit`` (default) COLMAP triangulates twice when the first pass says
+            the poses allow it: again with its observation filter lowered to 3x the median
+            point error, not below 2 px at the network's resolution (tracks are still
+            completed and merged at ``max_reproj_error``; the filter used is
+            ``result.reproj_limit``; README, *Known-pose mapping*). Pose-guided
+            matching (``guided``) gives more 3D points (fountain-P11: 1.2x) but also more
+            wrong 2-view points (synthetic scene, with COLMAP's fixed 4 px: accuracy@2cm
+            96.9 % -> 89.2 %; README,
             *Benchmarks*), so it is off by default.
         match_config, lift_config: matcher and line-lifting options.
         depth: optional ``name -> H x W depth (m) or None`` of depth maps registered to
@@ -404,6 +458,16 @@ def triangulate_scene(
     shutil.rmtree(tmp, ignore_errors=True)
     with stage("COLMAP triangulation", len(names)):
         tri = triangulate(rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle)
+        limit = conf.max_reproj_error
+        if conf.adaptive_limit:
+            limit = adaptive_reproj_limit(tri, conf.max_reproj_error, network_scale(feats, names))
+            if limit < conf.max_reproj_error:
+                shutil.rmtree(tmp, ignore_errors=True)
+                # only the filter is tightened: completing / merging tracks at the user's
+                # limit keeps a track whole where one of its views is off (castle-P19: 3.22
+                # observations per point against 3.17 with all three tightened)
+                tri = triangulate(rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle, limit)
+        logger.info("Reprojection limit %.2f px (--max-reproj-error %.2f)", limit, conf.max_reproj_error)
     if depth is not None:
         stats = correct_points_with_depth(tri, depth)
         logger.info("Depth correction: %s", stats)
@@ -412,7 +476,7 @@ def triangulate_scene(
     final = output / "model"
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)
-    result = TriangulationResult(tri, final, feats, matches, pairs, unmatched)
+    result = TriangulationResult(tri, final, feats, matches, pairs, unmatched, reproj_limit=limit)
     lines_identity = None
     for stale in _LINE_FILES:
         (output / stale).unlink(missing_ok=True)
@@ -427,7 +491,7 @@ def triangulate_scene(
             tri, tracks, views, vnames, output, lines_identity, images if conf.lines else None
         )
     result.outputs["map"] = write_map_identity(
-        output, tri, feats, lines_identity, inputs, result.outputs, unmatched
+        output, tri, feats, lines_identity, inputs, result.outputs, unmatched, limit
     )
     return result
 
@@ -440,7 +504,13 @@ def _load_result(output: Path, record: dict, feats: Path, matches: Path, pairs) 
 
     tri = pycolmap.Reconstruction(str(output / "model"))
     result = TriangulationResult(
-        tri, output / "model", feats, matches, pairs, list(record.get("unmatched", []))
+        tri,
+        output / "model",
+        feats,
+        matches,
+        pairs,
+        list(record.get("unmatched", [])),
+        reproj_limit=record.get("reproj_limit"),
     )
     if result.unmatched:
         logger.warning(
