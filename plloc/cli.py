@@ -337,6 +337,7 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             reference=args.reference,
             retrieval=retrieval,
+            adaptive_limit=args.adaptive_limit,
         )
         print(format_table(table))
         print(format_stages(stage_log(clear=True)))
@@ -643,6 +644,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--overwrite",
         action="store_true",
         help="with --scene: recompute the cached map features and query results",
+    )
+    p.add_argument(
+        "--no-adaptive-limit",
+        dest="adaptive_limit",
+        action="store_false",
+        help="with --scene: triangulate the map once at COLMAP's 4 px, without the adaptive observation "
+        "filter (`plloc triangulate --help`)",
     )
     add_arguments(p, LocalizationConfig, title="localization")
     _model_flags(p)

@@ -166,6 +166,14 @@ def test_localize_synthetic_7scenes(tmp_path):
     }
     for n in names:
         assert np.abs(small[n][4:] - np.array(gt[n][4:], float)).max() < 0.05
+    # the map's triangulation: the adaptive observation filter tightened on the exact poses;
+    # --no-adaptive-limit rebuilds the map (other options) at COLMAP's 4 px
+    assert 2.0 <= json.loads((out / "map" / "map.json").read_text())["reproj_limit"] < 4.0
+    plloc_cli("localize", "--scene", "synth", "--root", root, "-o", out, "--max-keypoints", 1024,
+              "--num-retrieved", 5, "--no-adaptive-limit")  # fmt: skip
+    stages = {s["stage"]: s for s in json.loads((out / "timings.json").read_text())}
+    assert "COLMAP triangulation" in stages
+    assert json.loads((out / "map" / "map.json").read_text())["reproj_limit"] == 4.0
 
 
 def test_localize_errors(tmp_path):

@@ -120,12 +120,14 @@ def build_map(
     depth_dir: str | Path | None = None,
     overwrite: bool = False,
     reference: str | Path | None = None,
+    adaptive_limit: bool = True,
 ) -> Path:
     """Reference model of the training frames and its point + line map.
 
     depth_dir: folder of depth maps registered to the colour images, laid out like the
     scene (``seq-XX/frame-XXXXXX.depth.png``, 16-bit millimetres; the scene folder itself
     for plloc's synthetic scenes): map points are depth-corrected (``mapping.depth``).
+    adaptive_limit: ``TriangulationConfig.adaptive_limit`` of the map's triangulation.
     """
     d = scene_dir(root, scene)
     output = Path(output)
@@ -158,7 +160,14 @@ def build_map(
             {n: file_sha256(depth_path(n)) if depth_path(n).is_file() else None for n in names}
         )
     triangulate_scene(
-        d, ref, output / "map", model=model, depth=depth, overwrite=overwrite, depth_identity=depth_identity
+        d,
+        ref,
+        output / "map",
+        model=model,
+        depth=depth,
+        overwrite=overwrite,
+        depth_identity=depth_identity,
+        adaptive_limit=adaptive_limit,
     )
     return output / "map"
 
@@ -176,6 +185,7 @@ def run(
     overwrite: bool = False,
     reference: str | Path | None = None,
     retrieval: dict[str, list[str]] | None = None,
+    adaptive_limit: bool = True,
 ) -> dict:
     """Map, localize, evaluate; writes ``poses_points.txt`` / ``poses_points_lines.txt``.
     Each query is extracted once and localized points-only and with lines.
@@ -185,13 +195,14 @@ def run(
     ``list_test.txt``); default: the dataset's KinectFusion poses and splits.
     retrieval: query -> database images (e.g. hloc's DenseVLAD top-10 pairs); default:
     plloc's VLAD.
+    adaptive_limit: the map triangulation's adaptive observation filter (``build_map``).
     """
     d = scene_dir(root, scene)
     output = Path(output)
     conf = config or LocalizationConfig()
     output.mkdir(parents=True, exist_ok=True)
     stage_log(clear=True, file=output / "timings.json")  # rewritten after each stage
-    map_dir = build_map(root, scene, output, model, every, depth_dir, overwrite, reference)
+    map_dir = build_map(root, scene, output, model, every, depth_dir, overwrite, reference, adaptive_limit)
     with stage("map load + VLAD"):
         lmap = LocalizationMap.load(map_dir)
     if reference is not None:
