@@ -103,7 +103,7 @@ class TriangulationResult:
     line_tracks: list = field(default_factory=list)
     line_errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
     outputs: dict = field(default_factory=dict)
-    reproj_limit: float | None = None  # px, the reprojection limit COLMAP triangulated with
+    reproj_limit: float | None = None  # px, COLMAP's observation filter in the final pass
 
     def summary(self) -> dict:
         rec = self.reconstruction
