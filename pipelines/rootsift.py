@@ -9,7 +9,6 @@ pycolmap.estimate_and_refine_absolute_pose. Keypoints are converted to COLMAP pi
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import cv2
@@ -20,10 +19,9 @@ from plloc.geometry import sampson_error, sampson_mask
 from plloc.mapping.colmap import (
     create_database,
     fundamental_from_poses,
-    triangulate,
     write_two_view,
 )
-from plloc.mapping.triangulation import adaptive_reproj_limit
+from plloc.mapping.triangulation import triangulate_adaptive
 from plloc.matching import match_points
 
 
@@ -65,12 +63,9 @@ def triangulate_rootsift(
         inl = sampson_error(F, feats[a][0][m[:, 0]], feats[b][0][m[:, 1]]) <= 4.0
         write_two_view(db, by_name[a].image_id, by_name[b].image_id, m, inl)
     db.close()
-    tri = triangulate(rec, out / "database.db", image_dir, out / "model")
-    limit = adaptive_reproj_limit(tri, 4.0) if adaptive else 4.0
-    if limit < 4.0:
-        shutil.rmtree(out / "model")
-        tri = triangulate(rec, out / "database.db", image_dir, out / "model", 4.0, 1.5, limit)
-    return tri
+    return triangulate_adaptive(
+        rec, out / "database.db", image_dir, out / "model", 4.0, 1.5, 1.0 if adaptive else None
+    )[0]
 
 
 def localize_rootsift(

@@ -161,6 +161,23 @@ def adaptive_reproj_limit(rec, max_error: float, scale: float = 1.0) -> float:
     return float(min(max_error, max(ADAPTIVE_FLOOR * scale, ADAPTIVE_FACTOR * float(np.median(errs)))))
 
 
+def triangulate_adaptive(
+    rec, db_path: Path, images: Path, output: Path, max_error: float, min_angle: float, scale=1.0
+):
+    """``colmap.triangulate`` with the adaptive second pass (``TriangulationConfig.adaptive_limit``):
+    returns (model, the observation filter of its last pass in px). ``scale``: image pixels per
+    network pixel (``network_scale``); None: one pass at ``max_error``."""
+    tri = triangulate(rec, db_path, images, output, max_error, min_angle)
+    limit = float(max_error) if scale is None else adaptive_reproj_limit(tri, max_error, scale)
+    if limit < max_error:
+        shutil.rmtree(output, ignore_errors=True)
+        # only the filter is tightened: completing / merging tracks at the user's limit keeps
+        # a track whole where one of its views is off (castle-P19: 3.22 observations per point
+        # against 3.17 with all three tightened)
+        tri = triangulate(rec, db_path, images, output, max_error, min_angle, limit)
+    return tri, limit
+
+
 def read_pair_matches(names, features: Path, matches: Path, pairs) -> dict[tuple[str, str], object]:
     """Validated matches of the pairs among ``names`` (read before anything is written:
     indices out of range, or matches of other features, are refused here)."""
@@ -457,16 +474,10 @@ def triangulate_scene(
     tmp = output / "model.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     with stage("COLMAP triangulation", len(names)):
-        tri = triangulate(rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle)
-        limit = conf.max_reproj_error
-        if conf.adaptive_limit:
-            limit = adaptive_reproj_limit(tri, conf.max_reproj_error, network_scale(feats, names))
-            if limit < conf.max_reproj_error:
-                shutil.rmtree(tmp, ignore_errors=True)
-                # only the filter is tightened: completing / merging tracks at the user's
-                # limit keeps a track whole where one of its views is off (castle-P19: 3.22
-                # observations per point against 3.17 with all three tightened)
-                tri = triangulate(rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle, limit)
+        scale = network_scale(feats, names) if conf.adaptive_limit else None
+        tri, limit = triangulate_adaptive(
+            rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle, scale
+        )
         logger.info("Reprojection limit %.2f px (--max-reproj-error %.2f)", limit, conf.max_reproj_error)
     if depth is not None:
         stats = correct_points_with_depth(tri, depth)
