@@ -19,6 +19,7 @@ from plloc.train.trainer import (
     TrainConfig,
     Trainer,
     descriptor_loss,
+    df_keep_loss,
     df_loss,
     export_weights,
     info_nce,
@@ -247,6 +248,41 @@ def test_paired_batches_and_finetune_stage(tiny_setup, tmp_path):
     ft.write_text(json.dumps(raw))
     with pytest.raises(FileNotFoundError, match="init checkpoint not found"):
         Trainer(TrainConfig.from_file(ft))
+
+
+def test_distance_field_keep_term(tiny_setup, tmp_path):
+    """``w_df_keep``: the student's distance field against a frozen copy of the ``init``
+    weights' (0 while the two networks agree, positive once the student moves, with gradients
+    into the encoder and the distance-field head); it needs ``init``."""
+    pred = torch.full((1, 1, 8, 8), 5.0)
+    assert float(df_keep_loss(pred, pred)) == 0
+    near = pred.clone()
+    near[..., 4, :] = 0.5  # a line the reference has and the prediction lacks
+    assert float(df_keep_loss(pred, near)) == pytest.approx(np.log(10) / 8, rel=1e-4)
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"out": "run/keep", "w_df_keep": 2.0})
+    cfg = tmp_path / "keep.json"
+    cfg.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match="w_df_keep > 0 needs 'init'"):
+        Trainer(TrainConfig.from_file(cfg))
+    init = tmp_path / "init.pt"
+    torch.manual_seed(3)
+    torch.save({"plloc_checkpoint": 1, "model": UPAL().state_dict(), "config": {}}, init)
+    raw["init"] = str(init)
+    cfg.write_text(json.dumps(raw))
+    trainer = Trainer(TrainConfig.from_file(cfg))
+    batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params))
+    trainer.net.eval()  # the keeper runs with its BatchNorm statistics: same network, same field
+    assert float(trainer.losses(batch)["df_keep"].detach()) < 1e-4
+    with torch.no_grad():
+        trainer.net.distance_field_branch[6].bias.add_(0.5)
+    losses = trainer.losses(batch)
+    assert losses["df_keep"] > 1e-3
+    losses["df_keep"].backward()
+    for module in (trainer.net.encoder_backbone.block1, trainer.net.distance_field_branch):
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+    trainer.train()
+    assert "df_keep" in (tmp_path / "run" / "keep" / "log.csv").read_text().splitlines()[0].split(",")
 
 
 def test_training_only_the_score_head(tiny_setup, tmp_path):

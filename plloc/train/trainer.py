@@ -15,7 +15,9 @@ soft-argmax keypoints of one warp, mapped into the other, should land on that wa
 keypoints), both on batches of warp pairs; keypoint placement (``w_kp``: in the windows of
 the teacher's NMS maxima the student's soft-argmax should give the teacher's sub-pixel
 keypoints); keypoint reliability (``w_rel``, R2D2-like: the score at a keypoint should say
-whether its descriptor finds the right keypoint in the other warp); and a feature hint
+whether its descriptor finds the right keypoint in the other warp); keeping the distance field
+of the ``init`` weights (``w_df_keep``: L1 to a frozen copy's, so that a stage trained for the
+points keeps the lines); and a feature hint
 (``w_feat``, FitNets-style):
 a 1x1 adapter of the student's Fn should give ``feat_teacher``'s Fn (per-pixel cosine), so
 the encoder learns what the teacher's score head reads, not only its output. The adapter
@@ -86,6 +88,10 @@ class TrainConfig:
     lambda_bce: float = 200.0
     w_heat: float = 1.0
     w_df: float = 1.0
+    # keep the distance field (beyond the paper, learning-without-forgetting): L1 between the
+    # student's -log(D / r) and that of the ``init`` weights (a frozen copy) at every pixel, so
+    # that a whole-network stage trained for the points keeps the lines it started with
+    w_df_keep: float = 0.0
     w_desc: float = 2.0
     # "l1": L1 summed over the 128 dims (the paper's); "cos": 1 - cosine similarity (what
     # matching compares), beyond the paper
@@ -178,6 +184,11 @@ class TrainConfig:
         check_range(self.rel_max_dist, "rel_max_dist", 0.0)
         check_range(self.rel_max_rotation, "rel_max_rotation", 0.0, 180.0)
         check_range(self.rel_max_scale, "rel_max_scale", 1.0)  # a ratio and its inverse
+        check_range(self.w_df_keep, "w_df_keep", 0.0)
+        if self.w_df_keep > 0 and self.init is None:
+            raise ValueError(
+                "w_df_keep > 0 needs 'init' (the checkpoint whose distance field is kept) in the config."
+            )
         if self.w_feat > 0 and self.feat_teacher is None:
             raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
 
@@ -225,6 +236,14 @@ def df_loss(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, df_min: f
     pn = -torch.log(pred / DF_RADIUS + 1e-6)
     gn = -torch.log(gt.clamp(min=df_min) / DF_RADIUS + 1e-6)
     return (pn - gn).abs()[mask].mean()
+
+
+def df_keep_loss(pred: torch.Tensor, kept: torch.Tensor) -> torch.Tensor:
+    """Mean L1 over all pixels between -log(D / r) of the prediction and of a reference
+    distance field (the same normalisation as :func:`df_loss`, 0 where both say "no line")."""
+    pn = -torch.log(pred / DF_RADIUS + 1e-6)
+    kn = -torch.log(kept / DF_RADIUS + 1e-6)
+    return (pn - kn).abs().mean()
 
 
 def warp_torch(H: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
@@ -382,6 +401,15 @@ class Trainer:
         self.desc_teacher = teacher(conf.desc_teacher)
         self.heat_teachers = [teacher(p) for p in conf.heat_teachers]
         self.feat_teacher = teacher(conf.feat_teacher) if conf.w_feat > 0 else None
+        self.df_keeper = None
+        if conf.w_df_keep > 0:
+            if not Path(conf.init).is_file():
+                raise FileNotFoundError(f"init checkpoint not found: {conf.init}. Fix 'init' in the config.")
+            self.df_keeper = teacher(conf.init)
+            if not self.df_keeper.has_distance_field:
+                raise ValueError(
+                    f"w_df_keep > 0 needs an init checkpoint with a distance field; {conf.init} has none."
+                )
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
         # the feature hint's adapter (trained with the student, not part of the model)
@@ -527,6 +555,11 @@ class Trainer:
                     with torch.no_grad():
                         tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
         heat = weighted_bce(out.heatmap.float(), target, conf.lambda_bce)
+        keep = None
+        if self.df_keeper is not None:
+            with torch.no_grad(), _autocast(self.device, conf.precision):
+                kept = self.df_keeper.forward_dense(image).distance_field.float()
+            keep = df_keep_loss(out.distance_field.float(), kept)
         dfl = df_loss(out.distance_field.float(), batch["df"], batch["df_valid"], conf.df_min)
         if tdescs:
             d, td = torch.cat(descs).float(), torch.cat(tdescs).float()
@@ -535,6 +568,9 @@ class Trainer:
             desc = heat.detach() * 0
         total = conf.w_heat * heat + conf.w_df * dfl + conf.w_desc * desc
         out_losses = {"total": total, "heat": heat, "df": dfl, "desc": desc}
+        if keep is not None:
+            out_losses["total"] = out_losses["total"] + conf.w_df_keep * keep
+            out_losses["df_keep"] = keep
         if conf.w_kp > 0 or conf.w_kp_kl > 0:
             terms, kls = [], []
             for b in range(image.shape[0]):
