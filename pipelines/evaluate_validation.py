@@ -248,6 +248,12 @@ def main() -> None:
         default=1,
         help="castle pose AUC over this many RANSAC seeds per pair (1 = seed 0, the earlier figures)",
     )
+    ap.add_argument(
+        "--precision",
+        default="auto",
+        choices=("auto", "fp32", "bf16"),
+        help="arithmetic of every model, the reference too (auto: bf16 where the CPU has bf16 hardware)",
+    )
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-castle", action="store_true")
     ap.add_argument("--eth3d", action="store_true", help="also triangulate the synthetic ETH3D-style scene")
@@ -274,6 +280,7 @@ def main() -> None:
             "--weights / --reference",
             max_keypoints=args.max_keypoints,
             nms_radius=None if label == "ALIKED-n16" else args.nms,
+            precision=args.precision,
         )
         for label, w in models.items()
     }
@@ -297,7 +304,7 @@ def main() -> None:
     )
     for label, model in loaded.items():
         t0 = time.perf_counter()
-        print(f"\n== {label}")
+        print(f"\n== {label} ({'bf16' if model.use_bf16 else 'fp32'} on {model.device.type})")
         if not args.no_castle:
             names = sorted({n for _, a, b in pairs for n in (a, b)})
             feats = {}
@@ -325,7 +332,14 @@ def main() -> None:
                 )
         if eth3d is not None and label != "ALIKED-n16":  # (no distance field: no plloc lines)
             e = eth3d_metrics(
-                load_or_exit(models[label], "--weights", max_keypoints=1024, nms_radius=args.nms), eth3d
+                load_or_exit(
+                    models[label],
+                    "--weights",
+                    max_keypoints=1024,
+                    nms_radius=args.nms,
+                    precision=args.precision,
+                ),
+                eth3d,
             )
             print(
                 f"  eth3d  points {e['points']}, line tracks {e['lines']}, "

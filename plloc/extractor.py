@@ -100,6 +100,12 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return dev
 
 
+# The bf16 arithmetic's name in feature files. "bf16-2": since 2026-12-20 the deformable
+# convolutions sample at fp32 positions (their bf16 positions had cost 0.015 of the castle-P19
+# precision), so features of the first bf16 path ("bf16") are not taken for today's.
+BF16_NUMERICS = "bf16-2"
+
+
 def cpu_supports_bf16() -> bool:
     """Whether oneDNN can run bf16 on this CPU at all (natively or emulated on AVX-512)."""
     try:
@@ -302,7 +308,7 @@ class Extractor:
             "nms_radius": self.nms_radius,  # the resolved default, so a changed default is seen
             # the resolved arithmetic: precision="auto" is bf16 on one CPU and fp32 on another,
             # and their features differ (so do a GPU's): a cache from the other is not reused
-            "numerics": "bf16" if self.use_bf16 else "fp32",
+            "numerics": BF16_NUMERICS if self.use_bf16 else "fp32",
             "device": self.device.type,
             "lines": self.line_config.to_dict(),
             "distance_field": self.has_distance_field,

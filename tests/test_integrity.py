@@ -65,9 +65,11 @@ def test_features_identity_records_resolved_defaults(random_checkpoint):
     assert extract.features_identity(other) != extract.features_identity(model)
     # precision "auto" resolves per machine (bf16 with bf16 hardware, else fp32): the
     # identity names the arithmetic used, so features of the other arithmetic are not reused
-    assert model.describe()["numerics"] == ("bf16" if model.use_bf16 else "fp32")
+    from plloc.extractor import BF16_NUMERICS, cpu_has_native_bf16
+
+    assert model.describe()["numerics"] == (BF16_NUMERICS if model.use_bf16 else "fp32")
+    assert BF16_NUMERICS != "bf16"  # the first bf16 path's features (bf16 sampling positions)
     fp32 = plloc.load_model(random_checkpoint, max_keypoints=16, precision="fp32")
-    from plloc.extractor import cpu_has_native_bf16
 
     with pytest.warns(UserWarning) if not cpu_has_native_bf16() else nullcontext():
         bf16 = plloc.load_model(random_checkpoint, max_keypoints=16, precision="bf16")

@@ -3,6 +3,7 @@ import pytest
 import torch
 
 import plloc
+from plloc.extractor import cpu_supports_bf16
 from plloc.models.deform import deform_conv3x3
 from plloc.models.upal import UPAL, bilinear_sample, dkd
 from plloc.models.weights import build_from_state_dict, load_network
@@ -47,6 +48,25 @@ def test_deform_conv_matches_brute_force():
     # zero offsets reduce to a plain convolution
     plain = torch.nn.functional.conv2d(x, weight, padding=1)
     assert torch.allclose(deform_conv3x3(x, torch.zeros_like(offset), weight), plain, atol=1e-5)
+
+
+@pytest.mark.skipif(not cpu_supports_bf16(), reason="CPU without bf16")
+def test_deform_conv_samples_at_fp32_positions_under_bf16():
+    """Under bf16 autocast only the values are bf16: the sampling positions stay fp32. A bf16
+    position of pixel 100 is rounded to a multiple of 0.5 px (its grid coordinate to 1/256 of
+    the map), which cost the embedded model 0.015 of its castle-P19 precision."""
+    h, w = 8, 200
+    cols = torch.arange(w, dtype=torch.float32)
+    x = torch.sin(cols / 7.0).expand(1, 1, h, w).contiguous()  # smooth, |value| <= 1
+    offset = torch.zeros(1, 18, h, w)
+    offset[:, 9] = 0.3  # the centre tap (k = 4) looks 0.3 px to the right
+    weight = torch.zeros(1, 1, 3, 3)
+    weight[0, 0, 1, 1] = 1.0
+    want = torch.sin((cols + 0.3) / 7.0)[1:-1]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = deform_conv3x3(x.to(torch.bfloat16), offset, weight)
+    err = (got[0, 0, 4, 1:-1].float() - want).abs().max().item()
+    assert err < 0.01  # bf16 rounding of the values only (positions in bf16: about 0.05)
 
 
 def test_bilinear_sample_matches_grid_sample():

@@ -26,20 +26,25 @@ def deform_conv3x3(x: torch.Tensor, offset: torch.Tensor, weight: torch.Tensor) 
         B x Cout x H x W.
     """
     b, c, h, w = x.shape
-    dtype = x.dtype
-    off = offset.to(dtype).view(b, 9, 2, h, w)
-    ys = torch.arange(h, device=x.device, dtype=dtype).view(1, 1, h, 1)
-    xs = torch.arange(w, device=x.device, dtype=dtype).view(1, 1, 1, w)
+    # The sampling positions are fp32 whatever the values' dtype: in bf16 (autocast) a position
+    # near pixel 100 rounds to a multiple of 0.5 px and a grid coordinate to 1/256 of the map.
+    # Sampling a bf16 map reads it in fp32 (a small map here: 1/8 and 1/32 resolution).
+    f32 = torch.float32
+    off = offset.to(f32).view(b, 9, 2, h, w)
+    ys = torch.arange(h, device=x.device, dtype=f32).view(1, 1, h, 1)
+    xs = torch.arange(w, device=x.device, dtype=f32).view(1, 1, 1, w)
     k = torch.arange(9, device=x.device)
-    ky = (k // 3 - 1).to(dtype).view(1, 9, 1, 1)
-    kx = (k % 3 - 1).to(dtype).view(1, 9, 1, 1)
+    ky = (k // 3 - 1).to(f32).view(1, 9, 1, 1)
+    kx = (k % 3 - 1).to(f32).view(1, 9, 1, 1)
     py = ys + ky + off[:, :, 0]  # B x 9 x H x W
     px = xs + kx + off[:, :, 1]
     # normalise to [-1, 1] with align_corners=True semantics
     gx = px * (2.0 / max(w - 1, 1)) - 1.0
     gy = py * (2.0 / max(h - 1, 1)) - 1.0
     grid = torch.stack([gx, gy], dim=-1).reshape(b, 9 * h, w, 2)
-    sampled = F.grid_sample(x, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    with torch.autocast(x.device.type, enabled=False):
+        sampled = F.grid_sample(x.to(f32), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    sampled = sampled.to(x.dtype)  # the convolution below runs in the values' dtype, as before
     # B x C x (9H) x W -> B x (C*9) x H x W, matching weight.view(Cout, C*9)
     sampled = sampled.view(b, c * 9, h, w)
     return F.conv2d(sampled, weight.reshape(weight.shape[0], c * 9, 1, 1).to(sampled.dtype))
