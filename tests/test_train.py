@@ -23,6 +23,7 @@ from plloc.train.trainer import (
     df_loss,
     export_weights,
     info_nce,
+    info_nce_detected,
     weighted_bce,
 )
 
@@ -119,6 +120,19 @@ def test_losses():
     assert float(info_nce(d, d, 0.05)) < 0.01  # each row is its own best match
     assert float(info_nce(d, d[torch.randperm(64)], 0.05)) > 1.0
     assert float(info_nce(d, d.flip(0), 0.05)) > float(info_nce(d, d, 0.05))
+    # harder negatives: the other view's detected keypoints count, except those near the GT projection
+    proj = torch.rand(64, 2) * 100
+    far = proj + 50.0
+    b = torch.nn.functional.normalize(d + 0.3 * torch.randn(64, 32), dim=1)  # the other view's
+    base = float(info_nce(d, b, 0.05))
+    # each query's own descriptor detected 1.4 px from its projection: the same point, ignored
+    near = float(info_nce_detected(d, b, d.clone(), proj, proj + 1.0, 0.05, 3.0))
+    # ... and detected far from it: a confuser that the loss must see
+    confused = float(info_nce_detected(d, b, d.clone(), proj, far, 0.05, 3.0))
+    assert base > 0.05 and base <= near < base + 0.5 and confused > near + 2.0
+    # with nothing detected beyond the ignore radius it is the plain InfoNCE
+    alone = info_nce_detected(d, b, d[:1].clone(), proj, proj[:1], 0.05, 1e9)
+    assert float(alone) == pytest.approx(base, rel=1e-4)
 
 
 @pytest.fixture()
@@ -240,7 +254,12 @@ def test_paired_batches_and_finetune_stage(tiny_setup, tmp_path):
     trainer = Trainer(TrainConfig.from_file(ft))
     assert trainer.step == 0 and all(torch.equal(first[k], v) for k, v in trainer.net.state_dict().items())
     batch = trainer._to_device(trainer.train_set.batch(trainer.rng, 2, 64, trainer.params, pairs=True))
-    assert "desc_nce" in trainer.losses(batch)
+    plain = trainer.losses(batch)
+    assert "desc_nce" in plain
+    trainer.conf.desc_nce_detected = True  # the other warp's detections as extra negatives
+    harder = trainer.losses(batch)
+    assert float(harder["desc_nce"]) > float(plain["desc_nce"])
+    trainer.conf.desc_nce_detected = False
     trainer.train()
     assert "desc_nce" in (tmp_path / "run" / "ft" / "log.csv").read_text().splitlines()[0]
     raw["init"] = "missing.pt"

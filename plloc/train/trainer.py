@@ -100,6 +100,11 @@ class TrainConfig:
     # between the student's descriptors at its keypoints and at their GT projections
     w_desc_nce: float = 0.0
     desc_nce_temperature: float = 0.05
+    # harder negatives for it (beyond the paper): the other warp's own detected keypoints join
+    # the negatives (those that mutual-NN matching must reject), except the ones within
+    # desc_nce_ignore px of the GT projection (the same point, detected a little apart)
+    desc_nce_detected: bool = False
+    desc_nce_ignore: float = 3.0
     # keypoint reprojection (ALIKED): mutual nearest keypoints within reproj_max_dist px
     w_reproj: float = 0.0
     reproj_max_dist: float = 3.0
@@ -185,6 +190,7 @@ class TrainConfig:
         check_range(self.rel_max_rotation, "rel_max_rotation", 0.0, 180.0)
         check_range(self.rel_max_scale, "rel_max_scale", 1.0)  # a ratio and its inverse
         check_range(self.w_df_keep, "w_df_keep", 0.0)
+        check_range(self.desc_nce_ignore, "desc_nce_ignore", 0.0)
         if self.w_df_keep > 0 and self.init is None:
             raise ValueError(
                 "w_df_keep > 0 needs 'init' (the checkpoint whose distance field is kept) in the config."
@@ -265,6 +271,32 @@ def info_nce(a: torch.Tensor, b: torch.Tensor, temperature: float) -> torch.Tens
     logits = a @ b.T / temperature
     target = torch.arange(len(a), device=a.device)
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
+
+
+def info_nce_detected(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    c: torch.Tensor,
+    proj: torch.Tensor,
+    kc: torch.Tensor,
+    temperature: float,
+    ignore: float,
+) -> torch.Tensor:
+    """InfoNCE with the other view's detected keypoints as extra negatives.
+
+    a (N x D): descriptors at keypoints of one view; b (N x D): at their GT projections in the
+    other; c (M x D): at the other view's detected keypoints kc (M x 2), proj (N x 2) the GT
+    projections. Row i of a should pick b[i] among all of b and those rows of c farther than
+    ``ignore`` px from proj[i]; b's side is the symmetric term of :func:`info_nce`.
+    """
+    pos = a @ b.T / temperature  # N x N
+    det = a @ c.T / temperature  # N x M
+    near = torch.cdist(proj.float(), kc.float()) < ignore
+    det = det.masked_fill(near, float("-inf"))
+    target = torch.arange(len(a), device=a.device)
+    la = F.cross_entropy(torch.cat([pos, det], dim=1), target)
+    lb = F.cross_entropy(pos.T, target)
+    return 0.5 * (la + lb)
 
 
 def reprojection_loss(
@@ -608,7 +640,20 @@ class Trainer:
                     continue
                 with _autocast(self.device, conf.precision):
                     db = self.net.descriptor_branch(out.features[k + 1], proj[inside])
-                nce.append(info_nce(descs[k][inside].float(), db.float(), conf.desc_nce_temperature))
+                if conf.desc_nce_detected:
+                    nce.append(
+                        info_nce_detected(
+                            descs[k][inside].float(),
+                            db.float(),
+                            descs[k + 1].float(),
+                            proj[inside],
+                            keypoints[k + 1],
+                            conf.desc_nce_temperature,
+                            conf.desc_nce_ignore,
+                        )
+                    )
+                else:
+                    nce.append(info_nce(descs[k][inside].float(), db.float(), conf.desc_nce_temperature))
             if nce:
                 n = torch.stack(nce).mean()
                 out_losses["total"] = out_losses["total"] + conf.w_desc_nce * n
