@@ -24,6 +24,7 @@ from plloc.train.trainer import (
     export_weights,
     info_nce,
     info_nce_detected,
+    match_distill_loss,
     weighted_bce,
 )
 
@@ -133,6 +134,19 @@ def test_losses():
     # with nothing detected beyond the ignore radius it is the plain InfoNCE
     alone = info_nce_detected(d, b, d[:1].clone(), proj, proj[:1], 0.05, 1e9)
     assert float(alone) == pytest.approx(base, rel=1e-4)
+    # match distillation: only the similarities count, so a rotated descriptor space costs
+    # nothing, a student that confuses what the teacher separates does
+    t0, t1 = d[:40], F.normalize(d[:40] + 0.2 * torch.randn(40, 32), dim=1)
+    q, _ = torch.linalg.qr(torch.randn(32, 32))
+    assert float(match_distill_loss(t0 @ q, t1 @ q, t0, t1, 0.05)) == pytest.approx(0.0, abs=1e-4)
+    s0 = (t0 + 0.5 * torch.randn(40, 32)).requires_grad_()
+    off = match_distill_loss(F.normalize(s0, dim=1), t1, t0, t1, 0.05)
+    assert float(off.detach()) > 0.1
+    off.backward()
+    assert s0.grad is not None and s0.grad.abs().sum() > 0
+    # rows and columns: a student matching view 1's keypoints one-to-many pays on the columns
+    many = match_distill_loss(t0, t1[:1].expand(40, -1), t0, t1, 0.05)
+    assert float(many) > float(off)
 
 
 @pytest.fixture()
@@ -260,6 +274,13 @@ def test_paired_batches_and_finetune_stage(tiny_setup, tmp_path):
     harder = trainer.losses(batch)
     assert float(harder["desc_nce"]) > float(plain["desc_nce"])
     trainer.conf.desc_nce_detected = False
+    trainer.conf.w_desc_match = 1.0  # the teacher's matching distributions, same batch
+    matched = trainer.losses(batch)
+    assert float(matched["desc_match"]) > 0
+    assert float(matched["total"]) == pytest.approx(
+        float(plain["total"]) + float(matched["desc_match"]), rel=1e-4
+    )
+    trainer.conf.w_desc_match = 0.0
     trainer.train()
     assert "desc_nce" in (tmp_path / "run" / "ft" / "log.csv").read_text().splitlines()[0]
     raw["init"] = "missing.pt"

@@ -17,7 +17,9 @@ the teacher's NMS maxima the student's soft-argmax should give the teacher's sub
 keypoints); keypoint reliability (``w_rel``, R2D2-like: the score at a keypoint should say
 whether its descriptor finds the right keypoint in the other warp); keeping the distance field
 of the ``init`` weights (``w_df_keep``: L1 to a frozen copy's, so that a stage trained for the
-points keeps the lines); and a feature hint
+points keeps the lines); harder InfoNCE negatives (``desc_nce_detected``: the other warp's
+detections); match distillation (``w_desc_match``: the descriptor teacher's matching
+distributions between the two warps, KL over rows and columns); and a feature hint
 (``w_feat``, FitNets-style):
 a 1x1 adapter of the student's Fn should give ``feat_teacher``'s Fn (per-pixel cosine), so
 the encoder learns what the teacher's score head reads, not only its output. The adapter
@@ -105,6 +107,12 @@ class TrainConfig:
     # desc_nce_ignore px of the GT projection (the same point, detected a little apart)
     desc_nce_detected: bool = False
     desc_nce_ignore: float = 3.0
+    # match distillation (beyond the paper): KL from the descriptor teacher's matching
+    # distributions (softmax over the other warp's detected keypoints of its descriptor
+    # similarities, rows and columns) to the student's, at the same keypoints; it teaches
+    # which candidates are confusable, not only where each descriptor should point
+    w_desc_match: float = 0.0
+    desc_match_temperature: float = 0.05
     # keypoint reprojection (ALIKED): mutual nearest keypoints within reproj_max_dist px
     w_reproj: float = 0.0
     reproj_max_dist: float = 3.0
@@ -191,6 +199,11 @@ class TrainConfig:
         check_range(self.rel_max_scale, "rel_max_scale", 1.0)  # a ratio and its inverse
         check_range(self.w_df_keep, "w_df_keep", 0.0)
         check_range(self.desc_nce_ignore, "desc_nce_ignore", 0.0)
+        check_range(self.w_desc_match, "w_desc_match", 0.0)
+        if self.desc_match_temperature <= 0:
+            raise ValueError(
+                f"desc_match_temperature must be > 0, got {self.desc_match_temperature}: use e.g. 0.05."
+            )
         if self.w_df_keep > 0 and self.init is None:
             raise ValueError(
                 "w_df_keep > 0 needs 'init' (the checkpoint whose distance field is kept) in the config."
@@ -297,6 +310,27 @@ def info_nce_detected(
     la = F.cross_entropy(torch.cat([pos, det], dim=1), target)
     lb = F.cross_entropy(pos.T, target)
     return 0.5 * (la + lb)
+
+
+def match_distill_loss(
+    s0: torch.Tensor, s1: torch.Tensor, t0: torch.Tensor, t1: torch.Tensor, temperature: float
+) -> torch.Tensor:
+    """KL(teacher || student) of the matching distributions between two views' keypoints.
+
+    s0 (N x D), s1 (M x D): the student's descriptors at the keypoints of view 0 and view 1;
+    t0, t1: the teacher's at the same keypoints (all L2-normalised). Each row (a keypoint of
+    view 0 over the keypoints of view 1) and each column is a softmax of similarity /
+    ``temperature``; the mean KL per row and per column, averaged. Zero when the student's
+    similarities equal the teacher's; gradients reach s0 and s1 only.
+    """
+    ls = s0 @ s1.T / temperature
+    lt = (t0 @ t1.T / temperature).detach()
+
+    def kl(student: torch.Tensor, teacher: torch.Tensor, dim: int) -> torch.Tensor:
+        log_s, log_t = F.log_softmax(student, dim), F.log_softmax(teacher, dim)
+        return (log_t.exp() * (log_t - log_s)).sum(dim).mean()
+
+    return 0.5 * (kl(ls, lt, 1) + kl(ls, lt, 0))
 
 
 def reprojection_loss(
@@ -555,9 +589,12 @@ class Trainer:
 
         with _autocast(self.device, self.conf.precision):
             heats = [dense(t).heatmap.float() for t in self.heat_teachers]
-            fn = dense(self.desc_teacher).features if self.conf.w_desc > 0 else None
+            fn = dense(self.desc_teacher).features if self._wants_teacher_descs() else None
             hint = dense(self.feat_teacher).features if self.feat_teacher is not None else None
         return torch.stack(heats).amax(0), fn, hint
+
+    def _wants_teacher_descs(self) -> bool:
+        return self.conf.w_desc > 0 or self.conf.w_desc_match > 0
 
     def losses(self, batch: dict) -> dict[str, torch.Tensor]:
         conf = self.conf
@@ -574,7 +611,7 @@ class Trainer:
                 else:
                     kpts, _, _ = dkd(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius)
                 keypoints.append(kpts.detach().float())
-                if conf.w_desc > 0 or conf.w_desc_nce > 0:
+                if self._wants_teacher_descs() or conf.w_desc_nce > 0:
                     descs.append(self.net.descriptor_branch(out.features[b], kpts))
                 if conf.w_rel > 0:  # what the reliability term needs: NMS cells and descriptors
                     cells.append(nms_cells(out.heatmap[b].detach(), conf.desc_keypoints, conf.nms_radius))
@@ -583,7 +620,7 @@ class Trainer:
                     else:
                         with torch.no_grad():
                             rel_descs.append(self.net.descriptor_branch(out.features[b], kpts).float())
-                if conf.w_desc > 0:
+                if self._wants_teacher_descs():
                     with torch.no_grad():
                         tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
         heat = weighted_bce(out.heatmap.float(), target, conf.lambda_bce)
@@ -658,6 +695,23 @@ class Trainer:
                 n = torch.stack(nce).mean()
                 out_losses["total"] = out_losses["total"] + conf.w_desc_nce * n
                 out_losses["desc_nce"] = n
+        if conf.w_desc_match > 0 and "H" in batch:
+            terms = []
+            for k in range(0, image.shape[0] - 1, 2):
+                if len(descs[k]) and len(descs[k + 1]):
+                    terms.append(
+                        match_distill_loss(
+                            descs[k].float(),
+                            descs[k + 1].float(),
+                            tdescs[k].float(),
+                            tdescs[k + 1].float(),
+                            conf.desc_match_temperature,
+                        )
+                    )
+            if terms:
+                m = torch.stack(terms).mean()
+                out_losses["total"] = out_losses["total"] + conf.w_desc_match * m
+                out_losses["desc_match"] = m
         if conf.w_reproj > 0 and "H" in batch:
             terms = []
             for k in range(0, image.shape[0] - 1, 2):
@@ -788,7 +842,7 @@ class Trainer:
                     conf.batch_size,
                     conf.crop,
                     self.params,
-                    pairs=conf.w_desc_nce > 0 or conf.w_reproj > 0 or conf.w_rel > 0,
+                    pairs=conf.w_desc_nce > 0 or conf.w_reproj > 0 or conf.w_rel > 0 or conf.w_desc_match > 0,
                 )
             )
             t0 = time.time()
