@@ -273,7 +273,7 @@ def warp_torch(H: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
 def window_kl(teacher: torch.Tensor, student: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
     """Mean over windows (N x K map values) of KL(softmax(teacher / T) || softmax(student / T)):
     DKD's soft-argmax weights of the student should be the teacher's (0 when the two maps
-    differ by a constant in each window)."""
+    differ by a constant in each window). Also the rows of :func:`match_distill_loss`."""
     logp = torch.log_softmax(teacher.float() / temperature, dim=1)
     logq = torch.log_softmax(student.float() / temperature, dim=1)
     return (logp.exp() * (logp - logq)).sum(1).mean()
@@ -323,14 +323,8 @@ def match_distill_loss(
     ``temperature``; the mean KL per row and per column, averaged. Zero when the student's
     similarities equal the teacher's; gradients reach s0 and s1 only.
     """
-    ls = s0 @ s1.T / temperature
-    lt = (t0 @ t1.T / temperature).detach()
-
-    def kl(student: torch.Tensor, teacher: torch.Tensor, dim: int) -> torch.Tensor:
-        log_s, log_t = F.log_softmax(student, dim), F.log_softmax(teacher, dim)
-        return (log_t.exp() * (log_t - log_s)).sum(dim).mean()
-
-    return 0.5 * (kl(ls, lt, 1) + kl(ls, lt, 0))
+    ss, st = s0 @ s1.T, (t0 @ t1.T).detach()
+    return 0.5 * (window_kl(st, ss, temperature) + window_kl(st.T, ss.T, temperature))
 
 
 def reprojection_loss(
