@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 import plloc
-from plloc.models.upal import UPAL, nms_cells, soft_argmax_at
+from plloc.models.upal import UPAL, dkd, nms_cells, soft_argmax_at
 from plloc.sample import sample_image
 from plloc.train.data import warp_sample
 from plloc.train.homography import HomographyParams, sample_quad
@@ -281,6 +281,26 @@ def test_paired_batches_and_finetune_stage(tiny_setup, tmp_path):
         float(plain["total"]) + float(matched["desc_match"]), rel=1e-4
     )
     trainer.conf.w_desc_match = 0.0
+    # the cross-view target: a pair of one image under the identity keeps the teacher's own
+    # descriptors; with the second image flipped, the targets move and so does the loss
+    same = {**batch, "image": batch["image"][[0, 0]].contiguous(), "H": torch.eye(3)[None]}
+    flip = {**same, "image": torch.cat([same["image"][:1], same["image"][:1].flip(-1)])}
+    trainer.conf.desc_cross_target = True
+    assert trainer._wants_pairs()
+    for b, moved in ((same, False), (flip, True)):
+        _, tfn, _ = trainer._teacher_targets(b["image"])
+        kps = [
+            dkd(trainer.net.forward_dense(b["image"][i : i + 1]).heatmap[0].detach(), 64, 2)[0]
+            for i in range(2)
+        ]
+        own = [trainer.desc_teacher.descriptor_branch(tfn[i], k).float() for i, k in enumerate(kps)]
+        crossed = trainer._cross_view_targets(b, tfn, kps, own)
+        cos = torch.cat([F.cosine_similarity(c, o, dim=1) for c, o in zip(crossed, own, strict=True)])
+        # (the tiny teacher's descriptors are alike everywhere: a small but clear move)
+        assert (cos.median() < 1 - 1e-4) if moved else (cos.min() > 1 - 1e-5), (moved, cos.median())
+    crossed_loss = float(trainer.losses(flip)["desc"])
+    trainer.conf.desc_cross_target = False
+    assert abs(crossed_loss - float(trainer.losses(flip)["desc"])) > 5e-4  # the L1 sees the new target
     trainer.train()
     assert "desc_nce" in (tmp_path / "run" / "ft" / "log.csv").read_text().splitlines()[0]
     raw["init"] = "missing.pt"

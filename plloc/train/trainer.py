@@ -19,7 +19,9 @@ whether its descriptor finds the right keypoint in the other warp); keeping the 
 of the ``init`` weights (``w_df_keep``: L1 to a frozen copy's, so that a stage trained for the
 points keeps the lines); harder InfoNCE negatives (``desc_nce_detected``: the other warp's
 detections); match distillation (``w_desc_match``: the descriptor teacher's matching
-distributions between the two warps, KL over rows and columns); and a feature hint
+distributions between the two warps, KL over rows and columns); a cross-view descriptor
+target (``desc_cross_target``: the teacher's descriptors at a keypoint and at its GT projection
+in the other warp, averaged); and a feature hint
 (``w_feat``, FitNets-style):
 a 1x1 adapter of the student's Fn should give ``feat_teacher``'s Fn (per-pixel cosine), so
 the encoder learns what the teacher's score head reads, not only its output. The adapter
@@ -113,6 +115,11 @@ class TrainConfig:
     # which candidates are confusable, not only where each descriptor should point
     w_desc_match: float = 0.0
     desc_match_temperature: float = 0.05
+    # cross-view descriptor target (beyond the paper): in batches of warp pairs, the descriptor
+    # teacher's target at a keypoint is the normalised mean of the teacher's descriptor there and
+    # at its GT projection in the other warp (where that falls inside the crop), so that the
+    # student is asked for what the teacher sees in both views rather than in one
+    desc_cross_target: bool = False
     # keypoint reprojection (ALIKED): mutual nearest keypoints within reproj_max_dist px
     w_reproj: float = 0.0
     reproj_max_dist: float = 3.0
@@ -587,6 +594,11 @@ class Trainer:
             hint = dense(self.feat_teacher).features if self.feat_teacher is not None else None
         return torch.stack(heats).amax(0), fn, hint
 
+    def _wants_pairs(self) -> bool:
+        c = self.conf
+        cross = c.desc_cross_target and self._wants_teacher_descs()
+        return c.w_desc_nce > 0 or c.w_reproj > 0 or c.w_rel > 0 or c.w_desc_match > 0 or cross
+
     def _wants_teacher_descs(self) -> bool:
         return self.conf.w_desc > 0 or self.conf.w_desc_match > 0
 
@@ -617,6 +629,8 @@ class Trainer:
                 if self._wants_teacher_descs():
                     with torch.no_grad():
                         tdescs.append(self.desc_teacher.descriptor_branch(tfn[b], kpts))
+        if conf.desc_cross_target and tdescs and "H" in batch:
+            tdescs = self._cross_view_targets(batch, tfn, keypoints, tdescs)
         heat = weighted_bce(out.heatmap.float(), target, conf.lambda_bce)
         keep = None
         if self.df_keeper is not None:
@@ -748,6 +762,29 @@ class Trainer:
         return out_losses
 
     @torch.no_grad()
+    def _cross_view_targets(self, batch: dict, tfn, keypoints: list, tdescs: list) -> list:
+        """``desc_cross_target``: each warp's teacher descriptors averaged (then normalised) with
+        the teacher's at the keypoints' GT projections in the other warp of its pair, for the
+        keypoints whose projection lies inside that crop (the others keep their own)."""
+        out = list(tdescs)
+        size, r = batch["image"].shape[-1], self.conf.nms_radius
+        for k in range(0, len(keypoints) - 1, 2):
+            H = batch["H"][k // 2].to(torch.float32)
+            for a, b, Hab in ((k, k + 1, H), (k + 1, k, torch.linalg.inv(H))):
+                if not len(keypoints[a]):
+                    continue
+                proj = warp_torch(Hab, keypoints[a])
+                inside = ((proj >= r) & (proj <= size - 1 - r)).all(1)
+                if not inside.any():
+                    continue
+                with _autocast(self.device, self.conf.precision):
+                    other = self.desc_teacher.descriptor_branch(tfn[b], proj[inside]).float()
+                t = tdescs[a].float().clone()
+                t[inside] = F.normalize(t[inside] + other, dim=1)
+                out[a] = t
+        return out
+
+    @torch.no_grad()
     def fit_adapter(self, batches: list[dict], max_pixels: int = 400_000) -> float:
         """Start the feature hint's adapter at the least-squares map from the student's Fn
         to the teacher's over a few batches (a random 1x1 start would take hundreds of steps
@@ -836,7 +873,7 @@ class Trainer:
                     conf.batch_size,
                     conf.crop,
                     self.params,
-                    pairs=conf.w_desc_nce > 0 or conf.w_reproj > 0 or conf.w_rel > 0 or conf.w_desc_match > 0,
+                    pairs=self._wants_pairs(),
                 )
             )
             t0 = time.time()
