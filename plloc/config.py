@@ -10,6 +10,7 @@ command-line flags, so the CLI never types a default twice.
 from __future__ import annotations
 
 import argparse
+import numbers
 import types
 import typing
 from dataclasses import MISSING, field, fields
@@ -30,7 +31,31 @@ def config_from_dict(cls, options: dict, what: str):
     unknown = sorted(set(options) - valid)
     if unknown:
         raise ValueError(f"Unknown {what} option(s) {unknown}; valid options: {sorted(valid)}.")
+    hints = typing.get_type_hints(cls)
+    for name, value in options.items():
+        _check_scalar_type(value, hints[name], f"{what} option {name!r}")
     return cls(**options)
+
+
+def _check_scalar_type(value, tp, name: str) -> None:
+    """Refuse a value of the wrong kind for a bool / int / float / str option (e.g. the string
+    "false" for a flag, which Python would read as true); other types are not checked here."""
+    base = _base_type(tp)
+    if base is None:
+        return
+    optional = isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union
+    if value is None and optional and type(None) in typing.get_args(tp):
+        return
+    is_bool = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's too
+    ok = {
+        bool: is_bool,
+        int: isinstance(value, numbers.Integral) and not is_bool,
+        float: isinstance(value, numbers.Real) and not is_bool,
+        str: isinstance(value, str),
+    }[base]
+    if not ok:
+        kind = {bool: "true or false (JSON, unquoted)", int: "an integer", float: "a number", str: "a string"}
+        raise ValueError(f"{name} must be {kind[base]}, got {value!r}.")
 
 
 def check_choice(value, choices, name: str) -> None:

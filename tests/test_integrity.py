@@ -204,6 +204,8 @@ def test_options_validate_themselves():
         LocalizationConfig(min_inliers=0)
     with pytest.raises(ValueError, match="Unknown matching option"):
         MatchConfig.from_dict({"ration": 0.8})
+    with pytest.raises(ValueError, match="must be a number"):
+        MatchConfig.from_dict({"ratio": "0.8"})
 
 
 def test_cli_defaults_are_the_library_defaults():

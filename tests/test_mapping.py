@@ -229,7 +229,12 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     names = sorted(set(g) & set(e))
     assert len(names) == 8
     A, B = np.array([e[n] for n in names]), np.array([g[n] for n in names])
-    assert similarity_residual(A, B) < 0.01  # metres, over a ~0.7 m camera path
+    # (2026-12-21: failed 2 times in 4 back-to-back runs on a busy 2-core machine, all 8 images
+    # registered and the residual 0.49-0.50 m, then passed 13 runs in a row: the message below
+    # says what the wrong model looked like, for whoever meets it next)
+    rec = sfm.reconstruction
+    info = {"mean_reproj": rec.compute_mean_reprojection_error(), "points3D": rec.num_points3D()}
+    assert similarity_residual(A, B) < 0.01, (similarity_residual(A, B), info)  # metres, ~0.7 m path
 
 
 def similarity_residual(A: np.ndarray, B: np.ndarray) -> float:

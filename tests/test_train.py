@@ -509,6 +509,13 @@ def test_bad_training_config(tmp_path):
     p.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         TrainConfig.from_file(p)
+    # a value of the wrong kind is refused, not read as something else ("false" is truthy)
+    for text, what in (('{"desc_cross_target": "false"}', "true or false"), ('{"steps": 3.5}', "an integer")):
+        p.write_text(text)
+        with pytest.raises(ValueError, match=what):
+            TrainConfig.from_file(p)
+    p.write_text('{"lr": 1, "steps": 3, "init": null, "desc_nce_detected": true}')  # an int for a float: fine
+    assert TrainConfig.from_file(p).lr == 1 and TrainConfig.from_file(p).init is None
 
 
 def test_shipped_training_configs_load_and_point_at_the_project_layout():
