@@ -43,8 +43,7 @@ def _check_scalar_type(value, tp, name: str) -> None:
     base = _base_type(tp)
     if base is None:
         return
-    optional = isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union
-    if value is None and optional and type(None) in typing.get_args(tp):
+    if value is None and type(None) in typing.get_args(tp):  # an optional option left unset
         return
     is_bool = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's too
     ok = {

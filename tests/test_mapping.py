@@ -234,7 +234,8 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     # says what the wrong model looked like, for whoever meets it next)
     rec = sfm.reconstruction
     info = {"mean_reproj": rec.compute_mean_reprojection_error(), "points3D": rec.num_points3D()}
-    assert similarity_residual(A, B) < 0.01, (similarity_residual(A, B), info)  # metres, ~0.7 m path
+    residual = similarity_residual(A, B)
+    assert residual < 0.01, (residual, info)  # metres, over a ~0.7 m camera path
 
 
 def similarity_residual(A: np.ndarray, B: np.ndarray) -> float:

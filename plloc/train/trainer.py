@@ -277,6 +277,11 @@ def warp_torch(H: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
     return p[:, :2] / p[:, 2:3]
 
 
+def inside_crop(pts: torch.Tensor, size: int, margin: float = 0) -> torch.Tensor:
+    """Mask of the points (N x 2) at least ``margin`` px inside a ``size`` px square crop."""
+    return ((pts >= margin) & (pts <= size - 1 - margin)).all(1)
+
+
 def window_kl(teacher: torch.Tensor, student: torch.Tensor, temperature: float = 0.1) -> torch.Tensor:
     """Mean over windows (N x K map values) of KL(softmax(teacher / T) || softmax(student / T)):
     DKD's soft-argmax weights of the student should be the teacher's (0 when the two maps
@@ -371,7 +376,7 @@ def reliability_targets(
     ``max_dist`` px of its projection H k0, else 0.0; and the mask of the keypoints whose
     projection falls inside the other crop (``size`` px square; only they are scored)."""
     proj = warp_torch(H, k0)
-    inside = ((proj >= 0) & (proj <= size - 1)).all(1)
+    inside = inside_crop(proj, size)
     if len(k1) == 0:
         return torch.zeros(len(k0), device=k0.device), inside
     nn = (d0 @ d1.T).argmax(1)
@@ -679,8 +684,7 @@ class Trainer:
             for k in range(0, image.shape[0] - 1, 2):
                 kp = keypoints[k]
                 proj = warp_torch(batch["H"][k // 2].to(kp), kp)
-                r = conf.nms_radius
-                inside = ((proj >= r) & (proj <= image.shape[-1] - 1 - r)).all(1)
+                inside = inside_crop(proj, image.shape[-1], conf.nms_radius)
                 if inside.sum() < 2:
                     continue
                 with _autocast(self.device, conf.precision):
@@ -767,14 +771,13 @@ class Trainer:
         the teacher's at the keypoints' GT projections in the other warp of its pair, for the
         keypoints whose projection lies inside that crop (the others keep their own)."""
         out = list(tdescs)
-        size, r = batch["image"].shape[-1], self.conf.nms_radius
         for k in range(0, len(keypoints) - 1, 2):
             H = batch["H"][k // 2].to(torch.float32)
             for a, b, Hab in ((k, k + 1, H), (k + 1, k, torch.linalg.inv(H))):
                 if not len(keypoints[a]):
                     continue
                 proj = warp_torch(Hab, keypoints[a])
-                inside = ((proj >= r) & (proj <= size - 1 - r)).all(1)
+                inside = inside_crop(proj, batch["image"].shape[-1], self.conf.nms_radius)
                 if not inside.any():
                     continue
                 with _autocast(self.device, self.conf.precision):
