@@ -229,13 +229,79 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     names = sorted(set(g) & set(e))
     assert len(names) == 8
     A, B = np.array([e[n] for n in names]), np.array([g[n] for n in names])
-    # (2026-12-21: failed 2 times in 4 back-to-back runs on a busy 2-core machine, all 8 images
-    # registered and the residual 0.49-0.50 m, then passed 13 runs in a row: the message below
-    # says what the wrong model looked like, for whoever meets it next)
+    # (2026-12-21: this failed 2 times in 4 runs, all 8 images registered, residual 0.49-0.50 m:
+    # COLMAP's mapper, unseeded, ended in a mirrored model at 0.7 px mean error in 4 of 24 seeds
+    # on this scene, most of whose pairs verify as planar. reconstruct now seeds COLMAP and keeps
+    # the best-fitting of 3 mapper runs: 0 of 24 base seeds failed, and reruns are identical)
     rec = sfm.reconstruction
     info = {"mean_reproj": rec.compute_mean_reprojection_error(), "points3D": rec.num_points3D()}
     residual = similarity_residual(A, B)
     assert residual < 0.01, (residual, info)  # metres, over a ~0.7 m camera path
+    # seeded: a rerun on the same features gives the same model (up to threaded arithmetic)
+    (tmp_path / "sfm2").mkdir()
+    shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "sfm2" / "features.h5")
+    again = reconstruct(
+        images,
+        tmp_path / "sfm2",
+        model=model,
+        camera_model="PINHOLE",
+        camera_params=[1050, 1050, 640, 480],
+        camera_mode="single",
+        lines=False,
+    ).reconstruction
+    e2 = {im.name: im.projection_center() for im in again.images.values() if im.has_pose}
+    assert sorted(e2) == names and similarity_residual(np.array([e2[n] for n in names]), A) < 1e-3
+
+
+def test_mapper_attempts_keep_the_best_fit(tmp_path, monkeypatch, caplog):
+    """Of several seeded mapper runs: the most registered images first, then the lowest mean
+    reprojection error; disagreeing runs are reported."""
+    import logging
+
+    import pycolmap
+
+    from plloc.mapping import reconstruction as rc
+
+    class Rec:
+        def __init__(self, n, err):
+            self.n, self.err = n, err
+
+        def num_reg_images(self):
+            return self.n
+
+        def compute_mean_reprojection_error(self):
+            return self.err
+
+    outcomes = {0: [Rec(8, 0.70), Rec(3, 0.2)], 1: [Rec(8, 0.28)], 2: [Rec(7, 0.10)], 5: [], 6: [Rec(4, 0.3)]}
+    seeds = []
+
+    def fake(db, images, out, options):
+        seeds.append(options.random_seed)
+        return dict(enumerate(outcomes[options.random_seed]))
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", fake)
+    conf = rc.ReconstructionConfig(attempts=3)
+    (tmp_path / "a").mkdir()
+    with caplog.at_level(logging.WARNING, logger=rc.logger.name):
+        best = rc._incremental(tmp_path / "db", tmp_path, tmp_path / "a", conf)
+    assert seeds == [0, 1, 2] and (best.n, best.err) == (8, 0.28)
+    assert "disagree" in caplog.text
+    (tmp_path / "b").mkdir()
+    seeds.clear()
+    one = rc._incremental(
+        tmp_path / "db", tmp_path, tmp_path / "b", rc.ReconstructionConfig(seed=5, attempts=2)
+    )
+    assert seeds == [5, 6] and one.n == 4  # a run without a model is skipped
+    (tmp_path / "c").mkdir()
+    outcomes[5] = []
+    assert (
+        rc._incremental(
+            tmp_path / "db", tmp_path, tmp_path / "c", rc.ReconstructionConfig(seed=5, attempts=1)
+        )
+        is None
+    )
+    with pytest.raises(ValueError, match="attempts"):
+        rc.ReconstructionConfig(attempts=0)
 
 
 def similarity_residual(A: np.ndarray, B: np.ndarray) -> float:

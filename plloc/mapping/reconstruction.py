@@ -55,9 +55,18 @@ class ReconstructionConfig:
         choices=("auto", "exhaustive", "retrieval"),
     )
     num_matched: int = option(20, "with retrieval: images matched with each image")
+    seed: int = option(0, "seed of COLMAP's RANSAC and mapper: the same inputs give the same model")
+    attempts: int = option(
+        3,
+        "incremental mapper runs (seeds seed, seed+1, ...); the model with the most registered images, "
+        "then the lowest mean reprojection error, is kept (a scene seen mostly as one plane can put a "
+        "single run in a mirrored local minimum)",
+    )
 
     def __post_init__(self):
         check_choice(self.mapper, ("incremental", "global"), "mapper")
+        check_range(self.seed, "seed", 0)
+        check_range(self.attempts, "attempts", 1)
         check_choice(self.pairs, ("auto", "exhaustive", "retrieval"), "pairs")
         check_range(self.num_matched, "num_matched", 1)
         check_choice(self.camera_mode, CAMERA_MODES, "camera_mode")
@@ -98,6 +107,45 @@ def _database(
                 db.write_matches(ids[a], ids[b], m.point_matches.astype(np.uint32))
     finally:
         db.close()
+
+
+def _largest(recs: dict) -> pycolmap.Reconstruction | None:
+    return max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
+
+
+def _incremental(db_path: Path, images: Path, sfm: Path, conf: ReconstructionConfig):
+    """``conf.attempts`` incremental mapper runs with consecutive seeds; the largest model of
+    each, and of those the one with the most registered images, then the lowest mean
+    reprojection error. On a scene seen mostly as one plane (most pairs verified as
+    planar) a run can end in a mirrored local minimum that registers every image: on the
+    synthetic test scene 4 of 24 seeds did, at 0.69-0.72 px mean error against 0.27-0.28 px,
+    camera centres up to 0.50 m off after a similarity alignment against 0.005 m: the worse
+    fit is what tells it apart."""
+    runs = []
+    for k in range(conf.attempts):
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = conf.seed + k
+        if conf.camera_params is not None:  # known intrinsics stay fixed
+            opts.ba_refine_focal_length = False
+            opts.ba_refine_extra_params = False
+        out = sfm / str(k)
+        out.mkdir()
+        rec = _largest(pycolmap.incremental_mapping(str(db_path), str(images), str(out), options=opts))
+        if rec is not None:
+            runs.append((rec.num_reg_images(), -rec.compute_mean_reprojection_error(), -k, rec))
+    if not runs:
+        return None
+    best = max(runs, key=lambda r: r[:3])
+    if len(runs) > 1:
+        errors = ", ".join(f"{r[0]} images / {-r[1]:.2f} px" for r in runs)
+        logger.info("%d mapper runs (seed %d+): %s; kept run %d", len(runs), conf.seed, errors, -best[2])
+        if max(-r[1] for r in runs) > 1.5 * -best[1] or len({r[0] for r in runs}) > 1:
+            logger.warning(
+                "The mapper runs disagree (%s); kept the one with the most images, then the lowest error. "
+                "More --attempts make the choice safer.",
+                errors,
+            )
+    return best[3]
 
 
 def reconstruct(
@@ -152,23 +200,22 @@ def reconstruct(
     sfm = output / "sfm.partial"
     shutil.rmtree(sfm, ignore_errors=True)
     sfm.mkdir()
+    verify = pycolmap.TwoViewGeometryOptions()
+    verify.ransac.random_seed = conf.seed
     with quiet_colmap():
         _database(db_path, images, names, feats, pair_matches, mode, reader)
-        pycolmap.verify_matches(str(db_path), str(output / "pairs.txt"))
+        pycolmap.verify_matches(str(db_path), str(output / "pairs.txt"), options=verify)
         if conf.mapper == "global":
-            recs = pycolmap.global_mapping(str(db_path), str(images), str(sfm))
+            gopts = pycolmap.GlobalPipelineOptions()
+            gopts.random_seed = conf.seed
+            rec = _largest(pycolmap.global_mapping(str(db_path), str(images), str(sfm), options=gopts))
         else:
-            opts = pycolmap.IncrementalPipelineOptions()
-            if conf.camera_params is not None:  # known intrinsics stay fixed
-                opts.ba_refine_focal_length = False
-                opts.ba_refine_extra_params = False
-            recs = pycolmap.incremental_mapping(str(db_path), str(images), str(sfm), options=opts)
-    if not recs:
+            rec = _incremental(db_path, images, sfm, conf)
+    if rec is None:
         raise RuntimeError(
             f"COLMAP registered no model from {len(names)} images: too few verified matches. "
             "Try more keypoints (--max-keypoints) or images with more overlap."
         )
-    rec = max(recs.values(), key=lambda r: r.num_reg_images())
     unreg = sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose})
     if unreg:
         logger.warning("%d image(s) were not registered: %s", len(unreg), unreg[:5])
