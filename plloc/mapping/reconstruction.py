@@ -65,8 +65,8 @@ class ReconstructionConfig:
 
     def __post_init__(self):
         check_choice(self.mapper, ("incremental", "global"), "mapper")
-        check_range(self.seed, "seed", 0)
-        check_range(self.attempts, "attempts", 1)
+        check_range(self.attempts, "attempts", 1, 1000)
+        check_range(self.seed, "seed", 0, 2**31 - 1 - self.attempts)  # COLMAP's seed is a C int
         check_choice(self.pairs, ("auto", "exhaustive", "retrieval"), "pairs")
         check_range(self.num_matched, "num_matched", 1)
         check_choice(self.camera_mode, CAMERA_MODES, "camera_mode")
