@@ -10,6 +10,7 @@ command-line flags, so the CLI never types a default twice.
 from __future__ import annotations
 
 import argparse
+import functools
 import numbers
 import types
 import typing
@@ -53,8 +54,27 @@ def _check_scalar_type(value, tp, name: str) -> None:
         str: isinstance(value, str),
     }[base]
     if not ok:
-        kind = {bool: "true or false (JSON, unquoted)", int: "an integer", float: "a number", str: "a string"}
+        kind = {
+            bool: "a bool (true / false in JSON, unquoted)",
+            int: "an integer",
+            float: "a number",
+            str: "a string",
+        }
         raise ValueError(f"{name} must be {kind[base]}, got {value!r}.")
+
+
+@functools.cache
+def _scalar_fields(cls) -> tuple[tuple[str, object], ...]:
+    hints = typing.get_type_hints(cls)
+    return tuple((f.name, hints[f.name]) for f in fields(cls) if _base_type(hints[f.name]) is not None)
+
+
+def check_types(config) -> None:
+    """Refuse a bool / int / float / str field of the wrong kind, with a message naming it
+    (call first in ``__post_init__``: a dataclass built directly, not from a dict, is checked
+    too; without it a string for a number fails later with a bare TypeError)."""
+    for name, tp in _scalar_fields(type(config)):
+        _check_scalar_type(getattr(config, name), tp, f"{type(config).__name__} option {name!r}")
 
 
 def check_choice(value, choices, name: str) -> None:

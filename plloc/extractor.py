@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import check_choice, check_range, config_from_dict, option
+from .config import check_choice, check_range, check_types, config_from_dict, option
 from .image import resize_max_side, rgb_to_grey, to_float_rgb, to_grey_uint8
 from .lines.detect import LineConfig, detect_lines
 from .models.upal import UPAL, dkd
@@ -58,6 +58,7 @@ class ExtractorConfig:
     )
 
     def __post_init__(self):
+        check_types(self)
         check_choice(self.precision, ("auto", "fp32", "bf16"), "precision")
         check_range(self.max_keypoints, "max_keypoints", 0)
         check_range(self.max_lines, "max_lines", 0)

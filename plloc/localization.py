@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .config import check_range, config_from_dict, option
+from .config import check_range, check_types, config_from_dict, option
 from .extractor import Extractor
 from .io import FeatureFile, digest
 from .match import MatchConfig, match_pair
@@ -53,6 +53,7 @@ class LocalizationConfig:
     )
 
     def __post_init__(self):
+        check_types(self)
         check_range(self.num_retrieved, "num_retrieved", 1)
         check_range(self.max_point_error, "max_point_error", 0.0)
         check_range(self.max_line_error, "max_line_error", 0.0)

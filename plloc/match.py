@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .config import check_range, config_from_dict, option
+from .config import check_range, check_types, config_from_dict, option
 from .geometry import sampson_mask
 from .io import FeatureFile, array_digest, match_entries, pair_key, stage_file, write_matches
 from .matching import (
@@ -53,6 +53,7 @@ class MatchConfig:
     lines: LineMatchConfig = field(default_factory=LineMatchConfig)
 
     def __post_init__(self):
+        check_types(self)
         check_range(self.ratio, "ratio", 0.0, 1.0, allow_none=True)
         check_range(self.min_similarity, "min_similarity", -1.0, 1.0, allow_none=True)
         check_range(self.epipolar_threshold, "epipolar_threshold", 0.0, allow_none=True)

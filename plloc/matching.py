@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from .config import check_choice, check_range, config_from_dict, option
+from .config import check_choice, check_range, check_types, config_from_dict, option
 from .geometry import (
     along,
     homog_lines,
@@ -190,6 +190,7 @@ class LineMatchConfig:
     threshold: float = option(0.2, "minimum assignment probability of a line match", cli=False)
 
     def __post_init__(self):
+        check_types(self)
         check_choice(self.method, ("sinkhorn", "nn"), "line matcher method")
         check_range(self.temperature, "line temperature", 1e-6)
         check_range(self.iterations, "Sinkhorn iterations", 1)

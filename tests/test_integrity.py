@@ -206,6 +206,21 @@ def test_options_validate_themselves():
         MatchConfig.from_dict({"ration": 0.8})
     with pytest.raises(ValueError, match="must be a number"):
         MatchConfig.from_dict({"ratio": "0.8"})
+    # built directly (the Python API) as well: the option is named, no bare TypeError
+    from plloc.lines.detect import LineConfig
+    from plloc.mapping.lines3d import LiftConfig
+
+    for make, what in (
+        (lambda: MatchConfig(ratio="0.8"), "MatchConfig option 'ratio' must be a number"),
+        (lambda: ReconstructionConfig(lines="false"), "'lines' must be a bool"),
+        (lambda: ReconstructionConfig(attempts=2.0), "'attempts' must be an integer"),
+        (lambda: TriangulationConfig(num_neighbors="5"), "'num_neighbors' must be an integer"),
+        (lambda: ExtractorConfig(precision=16), "'precision' must be a string"),
+        (lambda: LocalizationConfig(use_lines=1), "'use_lines' must be a bool"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            make()
+    LiftConfig(), LineConfig(), ReconstructionConfig(attempts=np.int64(2))  # numpy scalars are fine
 
 
 def test_cli_defaults_are_the_library_defaults():

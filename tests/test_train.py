@@ -510,7 +510,7 @@ def test_bad_training_config(tmp_path):
     with pytest.raises(ValueError, match="not valid JSON"):
         TrainConfig.from_file(p)
     # a value of the wrong kind is refused, not read as something else ("false" is truthy)
-    for text, what in (('{"desc_cross_target": "false"}', "true or false"), ('{"steps": 3.5}', "an integer")):
+    for text, what in (('{"desc_cross_target": "false"}', "a bool"), ('{"steps": 3.5}', "an integer")):
         p.write_text(text)
         with pytest.raises(ValueError, match=what):
             TrainConfig.from_file(p)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..config import config_from_dict
+from ..config import check_types, config_from_dict
 from ..image import rgb_to_grey, to_float_rgb, to_grey_uint8
 from ._lsd_core import df_field, grow_segments, pseudo_order
 
@@ -67,6 +67,7 @@ class LineConfig:
     df_validate: bool = True  # NFA test in DF mode
 
     def __post_init__(self):
+        check_types(self)
         if self.refine not in ("none", "std", "adv"):
             raise ValueError(f"refine must be 'none', 'std' or 'adv', got {self.refine!r}.")
         if not 0 < self.ang_th < 180:

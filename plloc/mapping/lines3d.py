@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import check_range
+from ..config import check_range, check_types
 from ._lines3d_core import best_agreeing, points_near_segments
 
 
@@ -125,6 +125,7 @@ class LiftConfig:
     point_weight: float = 0.0  # point-on-line terms in the refinement (measured: no gain, README)
 
     def __post_init__(self):
+        check_types(self)
         check_range(self.min_views, "min_views", 2)
         for name in (
             "min_plane_angle",

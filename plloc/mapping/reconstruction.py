@@ -19,7 +19,7 @@ import numpy as np
 import pycolmap
 
 from .. import extract, match
-from ..config import check_choice, check_range, config_from_dict, option
+from ..config import check_choice, check_range, check_types, config_from_dict, option
 from ..extractor import Extractor, load_model
 from ..io import FeatureFile
 from ..pairs import exhaustive_pairs, retrieval_pairs, write_pairs
@@ -64,6 +64,7 @@ class ReconstructionConfig:
     )
 
     def __post_init__(self):
+        check_types(self)
         check_choice(self.mapper, ("incremental", "global"), "mapper")
         check_range(self.attempts, "attempts", 1, 1000)
         check_range(self.seed, "seed", 0, 2**31 - 1 - self.attempts)  # COLMAP's seed is a C int

@@ -32,7 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import extract, match
-from ..config import check_range, config_from_dict, option
+from ..config import check_range, check_types, config_from_dict, option
 from ..extractor import Extractor, load_model
 from ..geometry import sampson_error
 from ..io import FeatureFile, MatchFile, array_digest, code_identity, digest, feature_counts, file_sha256
@@ -81,6 +81,7 @@ class TriangulationConfig:
     lines: bool = option(True, "lift 3D lines (--no-lines: points only)")
 
     def __post_init__(self):
+        check_types(self)
         check_range(self.num_neighbors, "num_neighbors", 1)
         check_range(self.max_angle, "max_angle", 0.0, 180.0)
         check_range(self.max_error, "max_error", 0.0)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..config import check_choice
+from ..config import check_choice, check_types
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,7 @@ class HomographyParams:
     aspect: str = "output"
 
     def __post_init__(self):
+        check_types(self)
         check_choice(self.aspect, ("output", "source"), "aspect")
 
 
