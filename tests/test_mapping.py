@@ -212,17 +212,13 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
 
     from plloc.mapping.reconstruction import reconstruct
 
-    (tmp_path / "sfm").mkdir()  # the same features: reconstruct resumes from them
-    shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "sfm" / "features.h5")
-    sfm = reconstruct(
-        images,
-        tmp_path / "sfm",
-        model=model,
-        camera_model="PINHOLE",
-        camera_params=[1050, 1050, 640, 480],
-        camera_mode="single",
-        lines=False,
-    )
+    def sfm_run(name):  # the same features: reconstruct resumes from them
+        (tmp_path / name).mkdir()
+        shutil.copy(tmp_path / "out" / "features.h5", tmp_path / name / "features.h5")
+        known = {"camera_model": "PINHOLE", "camera_params": [1050, 1050, 640, 480], "camera_mode": "single"}
+        return reconstruct(images, tmp_path / name, model=model, lines=False, **known)
+
+    sfm = sfm_run("sfm")
     gt = pycolmap.Reconstruction(str(ref))
     g = {im.name: im.projection_center() for im in gt.images.values()}
     e = {im.name: im.projection_center() for im in sfm.reconstruction.images.values() if im.has_pose}
@@ -238,17 +234,7 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     residual = similarity_residual(A, B)
     assert residual < 0.01, (residual, info)  # metres, over a ~0.7 m camera path
     # seeded: a rerun on the same features gives the same model (up to threaded arithmetic)
-    (tmp_path / "sfm2").mkdir()
-    shutil.copy(tmp_path / "out" / "features.h5", tmp_path / "sfm2" / "features.h5")
-    again = reconstruct(
-        images,
-        tmp_path / "sfm2",
-        model=model,
-        camera_model="PINHOLE",
-        camera_params=[1050, 1050, 640, 480],
-        camera_mode="single",
-        lines=False,
-    ).reconstruction
+    again = sfm_run("sfm2").reconstruction
     e2 = {im.name: im.projection_center() for im in again.images.values() if im.has_pose}
     assert sorted(e2) == names and similarity_residual(np.array([e2[n] for n in names]), A) < 1e-3
 
