@@ -16,6 +16,8 @@ import types
 import typing
 from dataclasses import MISSING, field, fields
 
+import numpy as np
+
 
 def option(default, help: str, choices=None, flag: str | None = None, cli: bool = True):
     """A dataclass field with its CLI help (``choices``: allowed values; ``flag``: the
@@ -46,7 +48,7 @@ def _check_scalar_type(value, tp, name: str) -> None:
         return
     if value is None and type(None) in typing.get_args(tp):  # an optional option left unset
         return
-    is_bool = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's too
+    is_bool = isinstance(value, (bool, np.bool_))  # numpy's too
     ok = {
         bool: is_bool,
         int: isinstance(value, numbers.Integral) and not is_bool,

@@ -220,7 +220,36 @@ def test_options_validate_themselves():
     ):
         with pytest.raises(ValueError, match=what):
             make()
-    LiftConfig(), LineConfig(), ReconstructionConfig(attempts=np.int64(2))  # numpy scalars are fine
+    from plloc.train.pseudo_gt import PseudoGTConfig
+    from plloc.train.trainer import TrainConfig
+
+    with pytest.raises(ValueError, match="'num_warps' must be an integer"):
+        PseudoGTConfig(num_warps="3")
+    with pytest.raises(ValueError, match="'w_rel' must be a number"):
+        TrainConfig(w_rel="1").check()
+    with pytest.raises(ValueError, match="camera_params must be a sequence of numbers"):
+        ReconstructionConfig(camera_model="PINHOLE", camera_params="1,2,3,4")
+    with pytest.raises(ValueError, match="attempts - 1"):
+        ReconstructionConfig(seed=2**31 - 2)  # the third run's seed would not fit COLMAP's int
+    # numpy scalars are fine
+    assert ReconstructionConfig(attempts=np.int64(2), lines=np.bool_(False), seed=2**31 - 2).seed
+    (
+        LiftConfig(),
+        LineConfig(),
+        MatchConfig(ratio=np.float32(0.8)),
+        TriangulationConfig(num_neighbors=np.int32(5)),
+    )
+
+
+def test_reconstruct_refuses_too_few_readable_images(tmp_path):
+    """Two files, one unreadable: refused before COLMAP runs, with a message naming the cause."""
+    import plloc
+    from plloc.mapping.reconstruction import reconstruct
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.random.default_rng(0).integers(0, 255, (96, 128), np.uint8))
+    (tmp_path / "b.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="Only 1 of the 2 images .* could be read"):
+        reconstruct(tmp_path, tmp_path / "out", model=plloc.load_model(max_keypoints=64, device="cpu"))
 
 
 def test_cli_defaults_are_the_library_defaults():

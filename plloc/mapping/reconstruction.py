@@ -58,16 +58,20 @@ class ReconstructionConfig:
     seed: int = option(0, "seed of COLMAP's RANSAC and mapper: the same inputs give the same model")
     attempts: int = option(
         3,
-        "incremental mapper runs (seeds seed, seed+1, ...); the model with the most registered images, "
-        "then the lowest mean reprojection error, is kept (a scene seen mostly as one plane can put a "
-        "single run in a mirrored local minimum)",
+        "incremental mapper runs (seeds seed, seed+1, ...; the global mapper runs once); the model "
+        "with the most registered images, then the lowest mean reprojection error, is kept (a scene "
+        "seen mostly as one plane can put a single run in a mirrored local minimum)",
     )
 
     def __post_init__(self):
         check_types(self)
         check_choice(self.mapper, ("incremental", "global"), "mapper")
         check_range(self.attempts, "attempts", 1, 1000)
-        check_range(self.seed, "seed", 0, 2**31 - 1 - self.attempts)  # COLMAP's seed is a C int
+        if not 0 <= self.seed <= 2**31 - self.attempts:  # the last run's seed is a C int for COLMAP
+            raise ValueError(
+                f"seed must be >= 0 and <= {2**31 - self.attempts} (2**31 - 1 - (attempts - 1)), "
+                f"got {self.seed}."
+            )
         check_choice(self.pairs, ("auto", "exhaustive", "retrieval"), "pairs")
         check_range(self.num_matched, "num_matched", 1)
         check_choice(self.camera_mode, CAMERA_MODES, "camera_mode")
@@ -75,7 +79,14 @@ class ReconstructionConfig:
             valid = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
             raise ValueError(f"Unknown camera model {self.camera_model!r}; valid models: {valid}.")
         if self.camera_params is not None:
-            object.__setattr__(self, "camera_params", tuple(float(p) for p in self.camera_params))
+            try:
+                params = tuple(float(p) for p in self.camera_params)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"camera_params must be a sequence of numbers (COLMAP pixels, e.g. PINHOLE "
+                    f"[fx, fy, cx, cy]), got {self.camera_params!r}."
+                ) from None
+            object.__setattr__(self, "camera_params", params)
             cam = pycolmap.Camera.create_from_model_name(1, self.camera_model, 1.0, 100, 100)
             if len(self.camera_params) != len(cam.params):
                 raise ValueError(
@@ -139,7 +150,9 @@ def _incremental(db_path: Path, images: Path, sfm: Path, conf: ReconstructionCon
     best = max(runs, key=lambda r: r[:3])
     if len(runs) > 1:
         errors = ", ".join(f"{r[0]} images / {-r[1]:.2f} px" for r in runs)
-        logger.info("%d mapper runs (seed %d+): %s; kept run %d", len(runs), conf.seed, errors, -best[2])
+        logger.info(
+            "%d mapper runs (seeds %d+): %s; kept seed %d", len(runs), conf.seed, errors, conf.seed - best[2]
+        )
         if max(-r[1] for r in runs) > 1.5 * -best[1] or len({r[0] for r in runs}) > 1:
             logger.warning(
                 "The mapper runs disagree (%s); kept the one with the most images, then the lowest error. "
@@ -177,7 +190,13 @@ def reconstruct(
     model = model or load_model(max_keypoints=2048)
     feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
     with FeatureFile(feats) as ff:
-        names = [n for n in names if n in ff.entries]  # unreadable images were skipped with a warning
+        readable = [n for n in names if n in ff.entries]  # unreadable images were skipped with a warning
+    if len(readable) < 2:
+        raise ValueError(
+            f"Only {len(readable)} of the {len(names)} images in {images} could be read; "
+            "reconstruction needs at least two (fix or remove the unreadable files)."
+        )
+    names = readable
     if conf.pairs == "exhaustive" or (
         conf.pairs == "auto" and auto_pairs_exhaustive(len(names), conf.num_matched)
     ):

@@ -23,6 +23,7 @@ import numba
 import numpy as np
 from tqdm import tqdm
 
+from ..config import check_range, check_types
 from ..geometry import warp_points
 from ..image import read_image, to_grey_uint8
 from ..lines import detect_lines
@@ -67,6 +68,13 @@ class PseudoGTConfig:
     min_length: float = 10.0  # LSD segments shorter than this (warped image px) are ignored
     max_side: int = 640  # images are resized to this long side first (training resolution)
     seed: int = 0
+
+    def __post_init__(self):
+        check_types(self)
+        check_range(self.num_warps, "num_warps", 1)
+        check_range(self.radius, "radius", 1e-6)
+        check_range(self.erode, "erode", 0)
+        check_range(self.max_side, "max_side", 16)
 
 
 def homographic_df(grey: np.ndarray, conf: PseudoGTConfig, rng: np.random.Generator) -> np.ndarray:

@@ -50,7 +50,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from ..config import check_choice, check_range, config_from_dict
+from ..config import check_choice, check_range, check_types, config_from_dict
 from ..evaluation import point_errors
 from ..io import digest
 from ..matching import match_points
@@ -196,6 +196,7 @@ class TrainConfig:
 
     def check(self) -> None:
         """Refuse option values the trainer cannot use (without loading any data)."""
+        check_types(self)
         _check_trainable(self.trainable)
         check_choice(self.crop_aspect, ("output", "source"), "crop_aspect")
         check_choice(self.desc_loss, ("l1", "cos"), "desc_loss")
