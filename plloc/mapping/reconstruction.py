@@ -233,8 +233,10 @@ def reconstruct(
             rec = _incremental(db_path, images, sfm, conf)
     if rec is None:
         raise RuntimeError(
-            f"COLMAP registered no model from {len(names)} images: too few verified matches. "
-            "Try more keypoints (--max-keypoints) or images with more overlap."
+            f"COLMAP registered no model from {len(names)} images: too few verified matches, or no "
+            "image pair it could start from. Try more keypoints (--max-keypoints), images with more "
+            "overlap, known intrinsics (--camera-params) or a simpler camera (--camera-model PINHOLE "
+            "--camera-mode single: a scene seen mostly as planes cannot calibrate a radial camera)."
         )
     unreg = sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose})
     if unreg:
