@@ -223,7 +223,7 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     g = {im.name: im.projection_center() for im in gt.images.values()}
     e = {im.name: im.projection_center() for im in sfm.reconstruction.images.values() if im.has_pose}
     names = sorted(set(g) & set(e))
-    assert len(names) == 8
+    assert len(names) == 8 and sfm.summary()["images_not_registered"] == 0
     A, B = np.array([e[n] for n in names]), np.array([g[n] for n in names])
     # (2026-12-21: this failed 2 times in 4 runs, all 8 images registered, residual 0.49-0.50 m:
     # COLMAP's mapper, unseeded, ended in a mirrored model at 0.7 px mean error in 4 of 24 seeds

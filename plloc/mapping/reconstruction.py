@@ -247,7 +247,9 @@ def reconstruct(
     rec.write(str(final))
     rec.write_text(str(final))
     shutil.rmtree(sfm, ignore_errors=True)
-    result = TriangulationResult(rec, final, feats, matches, pairs, unreg)
+    result = TriangulationResult(
+        rec, final, feats, matches, pairs, unreg, unmatched_key="images_not_registered"
+    )
     for stale in ("lines.h5", "lines.obj", "lines.ply"):
         (output / stale).unlink(missing_ok=True)
     lines_identity = None

@@ -100,11 +100,12 @@ class TriangulationResult:
     features: Path
     matches: Path
     pairs: list[tuple[str, str]]
-    unmatched: list[str]
+    unmatched: list[str]  # known poses: images without matches; SfM: images not registered
     line_tracks: list = field(default_factory=list)
     line_errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
     outputs: dict = field(default_factory=dict)
     reproj_limit: float | None = None  # px, COLMAP's observation filter in the final pass
+    unmatched_key: str = "images_without_matches"  # what ``unmatched`` counts, in the summary
 
     def summary(self) -> dict:
         rec = self.reconstruction
@@ -120,7 +121,7 @@ class TriangulationResult:
             "median_line_reprojection_error": float(np.median(self.line_errors))
             if len(self.line_errors)
             else float("nan"),
-            "images_without_matches": len(self.unmatched),
+            self.unmatched_key: len(self.unmatched),
         } | ({} if self.reproj_limit is None else {"reprojection_limit": self.reproj_limit})
 
 
