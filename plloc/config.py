@@ -34,9 +34,9 @@ def config_from_dict(cls, options: dict, what: str):
     unknown = sorted(set(options) - valid)
     if unknown:
         raise ValueError(f"Unknown {what} option(s) {unknown}; valid options: {sorted(valid)}.")
-    hints = typing.get_type_hints(cls)
-    for name, value in options.items():
-        _check_scalar_type(value, hints[name], f"{what} option {name!r}")
+    for name, tp in _scalar_fields(cls):
+        if name in options:
+            _check_scalar_type(options[name], tp, f"{what} option {name!r}")
     return cls(**options)
 
 

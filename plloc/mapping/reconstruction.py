@@ -133,7 +133,7 @@ def _incremental(db_path: Path, images: Path, sfm: Path, conf: ReconstructionCon
     synthetic test scene 4 of 24 seeds did, at 0.69-0.72 px mean error against 0.27-0.28 px,
     camera centres up to 0.50 m off after a similarity alignment against 0.005 m: the worse
     fit is what tells it apart."""
-    runs = []
+    runs = []  # (seed, registered images, mean reprojection error, model)
     for k in range(conf.attempts):
         opts = pycolmap.IncrementalPipelineOptions()
         opts.random_seed = conf.seed + k
@@ -144,22 +144,21 @@ def _incremental(db_path: Path, images: Path, sfm: Path, conf: ReconstructionCon
         out.mkdir()
         rec = _largest(pycolmap.incremental_mapping(str(db_path), str(images), str(out), options=opts))
         if rec is not None:
-            runs.append((rec.num_reg_images(), -rec.compute_mean_reprojection_error(), -k, rec))
+            runs.append((opts.random_seed, rec.num_reg_images(), rec.compute_mean_reprojection_error(), rec))
     if not runs:
         return None
-    best = max(runs, key=lambda r: r[:3])
+    # most images, then lowest error, then the first seed
+    best_seed, best_n, best_err, best = min(runs, key=lambda r: (-r[1], r[2], r[0]))
     if len(runs) > 1:
-        errors = ", ".join(f"{r[0]} images / {-r[1]:.2f} px" for r in runs)
-        logger.info(
-            "%d mapper runs (seeds %d+): %s; kept seed %d", len(runs), conf.seed, errors, conf.seed - best[2]
-        )
-        if max(-r[1] for r in runs) > 1.5 * -best[1] or len({r[0] for r in runs}) > 1:
+        errors = ", ".join(f"{n} images / {err:.2f} px" for _, n, err, _ in runs)
+        logger.info("%d mapper runs (seeds %d+): %s; kept seed %d", len(runs), conf.seed, errors, best_seed)
+        if max(r[2] for r in runs) > 1.5 * best_err or any(r[1] != best_n for r in runs):
             logger.warning(
                 "The mapper runs disagree (%s); kept the one with the most images, then the lowest error. "
                 "More --attempts make the choice safer.",
                 errors,
             )
-    return best[3]
+    return best
 
 
 def reconstruct(
