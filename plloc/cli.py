@@ -706,9 +706,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # a command-line run (not a call from Python): tune the process first
-        from .runtime import reexec_with_hugepages
+        from .runtime import exit_cleanly_on_sigterm, reexec_with_hugepages
 
         reexec_with_hugepages()
+        exit_cleanly_on_sigterm()
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="[plloc %(levelname)s] %(message)s"
@@ -723,7 +724,12 @@ def main(argv: list[str] | None = None) -> int:
         where = f" ({e.filename})" if getattr(e, "filename", None) else ""
         print(f"plloc {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
+        from .runtime import Terminated
+
+        if isinstance(e, Terminated):
+            print("Terminated; rerun the same command to resume.", file=sys.stderr)
+            return 143
         print("Interrupted; rerun the same command to resume.", file=sys.stderr)
         return 130
 

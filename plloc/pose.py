@@ -86,7 +86,9 @@ def check_camera(camera, image_size: tuple[int, int] | None = None, where: str =
     """A validated COLMAP-style camera dict: a known COLMAP model, the right number of
     parameters, and (when ``image_size`` (w, h) is given) the size of that image.
     ValueError naming ``where`` and the problem otherwise."""
-    import pycolmap
+    from .runtime import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     cam = camera_dict(camera)
     valid = [m for m in pycolmap.CameraModelId.__members__ if m not in ("INVALID",)]

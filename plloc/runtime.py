@@ -47,6 +47,48 @@ def configure_threads() -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM turned into an exception by ``exit_cleanly_on_sigterm`` (a KeyboardInterrupt, so
+    that code which cleans up after Ctrl-C cleans up after ``kill`` too)."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def exit_cleanly_on_sigterm() -> None:
+    """Command-line runs: SIGTERM (``kill``, a job scheduler's stop) raises ``Terminated`` in
+    the main thread, so the command stops like after Ctrl-C (one line, no stack dump, resumable)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+def import_pycolmap():
+    """``import pycolmap`` without its side effect on SIGTERM.
+
+    pycolmap's module initialisation installs glog's failure signal handler, which also
+    catches SIGTERM: a ``kill`` then prints a native stack trace, and a multi-threaded
+    process (a training run) was seen to hang in it instead of exiting. On the first import
+    this puts back the SIGTERM handling the process had before (the default, or
+    ``exit_cleanly_on_sigterm``'s); the crash signals keep glog's handler.
+    """
+    if "pycolmap" in sys.modules:
+        return sys.modules["pycolmap"]
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGTERM) if main else None
+    import pycolmap
+
+    if main and before is not None:
+        signal.signal(signal.SIGTERM, before)
+    return pycolmap
+
+
 def hugepages_available() -> bool:
     """glibc >= 2.35 with transparent huge pages in madvise or always mode."""
     if not sys.platform.startswith("linux"):

@@ -310,7 +310,9 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 
 def _distort(img: np.ndarray, K: np.ndarray, distortion) -> np.ndarray:
     """The image an OPENCV camera (K, k1 k2 p1 p2) sees of a pinhole render with K."""
-    import pycolmap
+    from .runtime import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     h, w = img.shape[:2]
     cam = pycolmap.Camera(

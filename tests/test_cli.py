@@ -107,3 +107,58 @@ def test_sample_and_lines_commands(tmp_path):
     n = int(proc.stdout.split()[0])
     assert n > 20
     assert cv2.imread(str(tmp_path / "lines.png")).shape == (480, 640, 3)
+
+
+SIGTERM_SCRIPT = """
+import sys, time
+import plloc.cli as cli
+from plloc.runtime import import_pycolmap
+
+def slow(args):  # stands in for a long command that uses pycolmap (triangulate, train)
+    import_pycolmap()
+    print("ready", flush=True)
+    time.sleep(60)
+    return 0
+
+cli._cmd_sample = slow
+sys.exit(cli.main())
+"""
+
+
+def test_sigterm_stops_a_command_cleanly(tmp_path):
+    """`kill` on a command that imported pycolmap: plloc's one-line stop (exit 143), not glog's
+    native stack dump (which pycolmap's import installs for SIGTERM, and which hung a training run)."""
+    import os
+    import signal
+
+    env = {**os.environ, "PLLOC_HUGEPAGES": "0"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", SIGTERM_SCRIPT, "sample", "-o", str(tmp_path / "x.png")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err
+    assert "Terminated; rerun the same command to resume." in err
+    assert "stack trace" not in err and "Traceback" not in err
+
+
+def test_importing_pycolmap_through_plloc_keeps_sigterm_default():
+    """Library use: plloc's modules import pycolmap through ``import_pycolmap``, so a ``kill``
+    ends the caller's process as it would without pycolmap (no glog stack dump)."""
+    import signal
+
+    code = (
+        "import os, signal, time\n"
+        "from plloc.runtime import import_pycolmap\n"
+        "import_pycolmap()\n"
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(10)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == -signal.SIGTERM, proc.stderr
+    assert "stack trace" not in proc.stderr and "Aborted" not in proc.stderr

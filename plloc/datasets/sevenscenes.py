@@ -96,7 +96,9 @@ def published_split(reference: str | Path):
 
 def reference_model(poses: dict[str, np.ndarray], camera: dict, output: str | Path):
     """A COLMAP model (one camera, the given poses, no points) written to ``output``."""
-    import pycolmap
+    from ..runtime import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     rec = pycolmap.Reconstruction()
     cam = pycolmap.Camera(

@@ -73,7 +73,9 @@ def collect_tracks(lines3d: dict, index_of_id: dict[int, int]):
 
 def map_inputs(map_dir: Path):
     """(model, {image_id: lines}, {(id_a, id_b): line matches}, image names by id) of a plloc map."""
-    import pycolmap
+    from ..runtime import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     map_dir = Path(map_dir)
     recon = pycolmap.Reconstruction(str(map_dir / "model"))

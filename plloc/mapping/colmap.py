@@ -11,7 +11,10 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import pycolmap
+
+from ..runtime import import_pycolmap
+
+pycolmap = import_pycolmap()
 
 logger = logging.getLogger(__name__)
 

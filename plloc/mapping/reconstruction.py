@@ -16,17 +16,19 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import pycolmap
 
 from .. import extract, match
 from ..config import check_choice, check_range, check_types, config_from_dict, option
 from ..extractor import Extractor, load_model
 from ..io import FeatureFile
 from ..pairs import exhaustive_pairs, retrieval_pairs, write_pairs
+from ..runtime import import_pycolmap
 from .colmap import model_digest, quiet_colmap
 from .export import export_map
 from .lines3d import LiftConfig, track_errors
 from .triangulation import TriangulationResult, lift_scene_lines, read_pair_matches, write_map_identity
+
+pycolmap = import_pycolmap()
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
 

@@ -511,7 +511,9 @@ def triangulate_scene(
 
 def _load_result(output: Path, record: dict, feats: Path, matches: Path, pairs) -> TriangulationResult:
     """The result of an earlier run whose inputs and files are unchanged (``_reusable_map``)."""
-    import pycolmap
+    from ..runtime import import_pycolmap
+
+    pycolmap = import_pycolmap()
 
     from .export import read_tracks
 
