@@ -10,6 +10,7 @@ from pathlib import Path
 
 from . import __version__
 from .config import add_arguments, from_arguments
+from .runtime import Terminated
 
 logger = logging.getLogger("plloc")
 
@@ -724,12 +725,10 @@ def main(argv: list[str] | None = None) -> int:
         where = f" ({e.filename})" if getattr(e, "filename", None) else ""
         print(f"plloc {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt as e:
-        from .runtime import Terminated
-
-        if isinstance(e, Terminated):
-            print("Terminated; rerun the same command to resume.", file=sys.stderr)
-            return 143
+    except Terminated:  # SIGTERM (exit_cleanly_on_sigterm); before its base class KeyboardInterrupt
+        print("Terminated; rerun the same command to resume.", file=sys.stderr)
+        return 143
+    except KeyboardInterrupt:
         print("Interrupted; rerun the same command to resume.", file=sys.stderr)
         return 130
 

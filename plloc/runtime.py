@@ -11,7 +11,9 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import signal
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -59,9 +61,6 @@ def _raise_terminated(signum, frame) -> None:
 def exit_cleanly_on_sigterm() -> None:
     """Command-line runs: SIGTERM (``kill``, a job scheduler's stop) raises ``Terminated`` in
     the main thread, so the command stops like after Ctrl-C (one line, no stack dump, resumable)."""
-    import signal
-    import threading
-
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_terminated)
 
@@ -77,9 +76,6 @@ def import_pycolmap():
     """
     if "pycolmap" in sys.modules:
         return sys.modules["pycolmap"]
-    import signal
-    import threading
-
     main = threading.current_thread() is threading.main_thread()
     before = signal.getsignal(signal.SIGTERM) if main else None
     import pycolmap
