@@ -41,6 +41,7 @@ import hashlib
 import json
 import logging
 import os
+import re
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -588,51 +589,56 @@ def read_arrays_file(path: str | Path) -> tuple[dict[str, np.ndarray], dict | No
 
 
 # ---- array caches (training pseudo ground truth) ----------------------------------
-# One flat dataset per name (escaped with ``escape_name``), each with an ``identity``
-# attribute (what it was computed from) and ``complete`` set last.
+# Content-addressed: one flat dataset per entry, keyed by its ``identity`` (a digest of
+# everything the array is a function of), with ``identity``, ``name`` and, set last,
+# ``complete`` attributes. Variants of one name (other options, another image file) sit
+# side by side, so switching between them recomputes nothing. Files written when entries
+# were keyed by escaped name stay readable: lookups go through the ``identity`` attribute.
 
 
-def array_names(path: str | Path) -> dict[str, str | None]:
-    """Complete arrays of an array cache file: name -> the ``identity`` attribute it was
-    stored with (None when absent)."""
+def array_index(path: str | Path) -> dict[str, str]:
+    """Complete arrays of an array cache file: identity -> dataset key (entries without
+    an identity cannot be matched to any input and are ignored)."""
     try:
         with h5py.File(path, "r") as h5:
-            return {
-                unescape_name(k): h5[k].attrs.get("identity")
-                for k in h5
-                if h5[k].attrs.get("complete", False)
-            }
+            index = {}
+            for k in h5:
+                attrs = h5[k].attrs
+                ident = attrs.get("identity")
+                if attrs.get("complete", False) and ident is not None:
+                    index[str(ident)] = k
+            return index
     except OSError:
         return {}  # unreadable (killed mid-write): treated as empty, rebuilt
 
 
-def append_array(path: str | Path, name: str, array: np.ndarray, attrs: dict | None = None) -> None:
-    """Add one array to a cache file (created if needed); marked complete last."""
+def append_array(path: str | Path, identity: str, array: np.ndarray, name: str = "") -> None:
+    """Add one array to a cache file (created if needed) under its identity; marked
+    complete last."""
+    if not re.fullmatch(r"[0-9a-f]{16,128}", identity):
+        raise ValueError(f"an array cache identity must be a hex digest, not {identity!r}")
     try:
         h5 = h5py.File(path, "a")
     except OSError:
         Path(path).unlink()  # corrupt partial file from a killed run
         h5 = h5py.File(path, "a")
     with h5:
-        key = escape_name(name)
-        if key in h5:
-            del h5[key]
-        ds = h5.create_dataset(key, data=array, compression="gzip", compression_opts=1)
-        for k, v in (attrs or {}).items():
-            ds.attrs[k] = v
+        if identity in h5:
+            del h5[identity]
+        ds = h5.create_dataset(identity, data=array, compression="gzip", compression_opts=1)
+        ds.attrs["identity"] = identity
+        ds.attrs["name"] = name
         ds.attrs["complete"] = True
 
 
-def read_arrays(path: str | Path, names: dict[str, str] | None = None) -> dict[str, np.ndarray]:
-    """Complete arrays of a cache file; with ``names`` (name -> identity), only those,
-    and each must carry that identity."""
+def read_arrays(path: str | Path, identities: dict[str, str]) -> dict[str, np.ndarray]:
+    """name -> the array stored with ``identities[name]``, for every name given."""
+    index = array_index(path)
     with open_h5(path) as h5:
-        if names is None:
-            return {unescape_name(k): h5[k][()] for k in h5 if h5[k].attrs.get("complete", False)}
         out = {}
-        for n, ident in names.items():
-            ds = h5.get(escape_name(n))
-            if ds is None or ds.attrs.get("identity") != ident:
+        for n, ident in identities.items():
+            key = index.get(ident)
+            if key is None:
                 raise StageMismatch(f"{path}: no up-to-date entry for {n}; rebuild the cache.")
-            out[n] = ds[()]
+            out[n] = h5[key][()]
         return out

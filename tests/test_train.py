@@ -594,3 +594,46 @@ def test_training_log_keeps_its_columns(tmp_path):
     rows = list(csv.DictReader(log.open()))
     assert [r["step"] for r in rows] == ["1", "2", "3"] and [r["sec"] for r in rows] == ["0.5", "0.6", "0.7"]
     assert [r["rel"] for r in rows] == ["", "3.0", ""] and not log.with_suffix(".tmp").exists()
+
+
+def test_pseudo_gt_cache_keeps_variants_and_never_reuses_another_input(tmp_path):
+    """Entries are stored under their content identity: a second set of options adds its
+    own fields next to the first (switching back recomputes nothing), and a changed image
+    file gets a new field, never the old one; files keyed by name (older plloc) still read."""
+    import h5py
+
+    from plloc.io import array_index, escape_name, read_arrays
+    from plloc.train.pseudo_gt import build_cache, cache_identities, load_fields
+
+    imgs = {}
+    for i in range(2):
+        imgs[f"im{i}"] = tmp_path / f"im{i}.png"
+        cv2.imwrite(str(imgs[f"im{i}"]), sample_image(96, 64, seed=i))
+    a, b = PseudoGTConfig(num_warps=2, max_side=96), PseudoGTConfig(num_warps=2, max_side=96, seed=3)
+    cache = tmp_path / "df.h5"
+    fa = load_fields(imgs, cache, a, workers=1)
+    fb = load_fields(imgs, cache, b, workers=1)
+    index = array_index(cache)
+    assert set(cache_identities(imgs, a).values()) | set(cache_identities(imgs, b).values()) == set(index)
+    assert not np.array_equal(fa["im0"], fb["im0"], equal_nan=True)  # other warps, other field
+    mtime = cache.stat().st_mtime_ns
+    again = load_fields(imgs, cache, a, workers=1)  # back to a: read, not recomputed
+    assert cache.stat().st_mtime_ns == mtime
+    assert all(np.array_equal(fa[n], again[n], equal_nan=True) for n in imgs)
+    # another image under the same name: a new entry; the old field is not handed out for it
+    cv2.imwrite(str(imgs["im0"]), sample_image(96, 64, seed=7))
+    fc = load_fields(imgs, cache, a, workers=1)
+    assert len(array_index(cache)) == 5
+    assert not np.array_equal(fc["im0"], fa["im0"], equal_nan=True)
+    # a file from before (entries keyed by escaped name, identity in an attribute) is read
+    old = tmp_path / "old.h5"
+    want = cache_identities(imgs, a)
+    with h5py.File(old, "w") as h5:
+        for n in imgs:
+            ds = h5.create_dataset(escape_name(n), data=fc[n].astype(np.float16))
+            ds.attrs["identity"], ds.attrs["complete"] = want[n], True
+    mtime = old.stat().st_mtime_ns
+    assert build_cache(imgs, old, a) == old and old.stat().st_mtime_ns == mtime
+    assert np.array_equal(read_arrays(old, want)["im1"], fc["im1"].astype(np.float16), equal_nan=True)
+    with pytest.raises(ValueError, match="rebuild the cache"):
+        read_arrays(old, cache_identities(imgs, b))

@@ -151,36 +151,38 @@ def build_cache(
 
     Resumable: results go to ``<cache>.partial`` and the file is renamed when complete;
     a rerun skips the images already in the partial file. Entries are identified by
-    content (``entry_identity``: image bytes, name, options): an entry computed from
-    another image file or with other options is recomputed, never reused.
+    content (``entry_identity``: image bytes, name, options) and stored under that
+    identity: an entry computed from another image file or with other options is never
+    reused, and is kept next to the new one (switching back to those options recomputes
+    nothing; each variant adds its own ~0.2 MB per image; delete the file to clear them).
     """
-    from ..io import append_array, array_names, output_lock, partial_path
+    from ..io import append_array, array_index, output_lock, partial_path
 
     cache = Path(cache)
     with output_lock(cache):  # two trainers sharing a cache: the second waits, then reads it
         want = cache_identities(images, conf)
-        if cache.is_file():
-            stored = array_names(cache)
-            if all(stored.get(n) == i for n, i in want.items()):
-                return cache
+        if cache.is_file() and set(want.values()) <= set(array_index(cache)):
+            return cache
         partial = partial_path(cache)
         if cache.is_file() and not partial.exists():
-            os.replace(cache, partial)  # a cache missing (or with stale) images: extend it
-        stored = array_names(partial) if partial.is_file() else {}
-        done = {n for n, i in want.items() if stored.get(n) == i}
-        if stored and len(done) < len(set(stored) & set(want)):
+            os.replace(cache, partial)  # a cache missing these images or options: extend it
+        stored = array_index(partial) if partial.is_file() else {}
+        todo = [(n, str(p), conf) for n, p in sorted(images.items()) if want[n] not in stored]
+        if stored and todo:
             logger.info(
-                "Recomputing %d cached field(s) whose image or options changed.",
-                len(set(stored) & set(want)) - len(done),
+                "Pseudo-GT cache %s: computing %d field(s) it holds for no image with these "
+                "bytes and options, reusing %d.",
+                cache,
+                len(todo),
+                len(images) - len(todo),
             )
-        todo = [(n, str(p), conf) for n, p in sorted(images.items()) if n not in done]
         workers = workers or min(2, os.cpu_count() or 1)
         bar = tqdm(total=len(images), initial=len(images) - len(todo), desc="pseudo-GT DF", unit="img")
         if todo:
             # spawn, not fork: the parent may already run numba/torch thread pools
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
                 for name, df in pool.map(_one, todo, chunksize=4):
-                    append_array(partial, name, df.astype(np.float16), attrs={"identity": want[name]})
+                    append_array(partial, want[name], df.astype(np.float16), name=name)
                     bar.update()
         bar.close()
         os.replace(partial, cache)
