@@ -521,7 +521,8 @@ def test_bad_training_config(tmp_path):
 def test_shipped_training_configs_load_and_point_at_the_project_layout():
     """Every config in pipelines/train parses (no unknown or misspelt option, no value the
     trainer refuses) and its relative paths resolve to ../shared (data, teachers) and the
-    repo's runs/ folder (an ``init`` may also be the shipped weights), wherever it is run from."""
+    repo's runs/ folder (an ``init`` or a teacher may also be the shipped weights), wherever
+    it is run from."""
     repo = Path(__file__).resolve().parents[1]
     configs = sorted((repo / "pipelines" / "train").glob("*.json"))
     assert len(configs) >= 20
@@ -529,8 +530,10 @@ def test_shipped_training_configs_load_and_point_at_the_project_layout():
     shipped = repo / "plloc" / "weights" / "plloc_upal.pt"
     for path in configs:
         conf = TrainConfig.from_file(path)
-        for p in [*conf.images, conf.desc_teacher, *conf.heat_teachers]:
+        for p in conf.images:
             assert Path(p).is_relative_to(shared), (path.name, p)
+        for p in [conf.desc_teacher, *conf.heat_teachers]:  # ALIKED, or plloc's own weights
+            assert Path(p).is_relative_to(shared) or Path(p) == shipped, (path.name, p)
         for p in [conf.df_cache, conf.out]:
             assert Path(p).is_relative_to(runs), (path.name, p)
         if conf.init:
