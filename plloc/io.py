@@ -612,6 +612,29 @@ def array_index(path: str | Path) -> dict[str, str]:
         return {}  # unreadable (killed mid-write): treated as empty, rebuilt
 
 
+def h5_readable(path: str | Path) -> bool:
+    """Whether an HDF5 file opens (a run killed mid-write can leave one that does not)."""
+    try:
+        with h5py.File(path, "r"):
+            return True
+    except OSError:
+        return False
+
+
+def merge_arrays(src: str | Path, dst: str | Path) -> int:
+    """Copy into ``dst`` the complete arrays of ``src`` whose identity ``dst`` lacks;
+    returns how many."""
+    have, todo = array_index(dst), array_index(src)
+    todo = {i: k for i, k in todo.items() if i not in have}
+    if todo:
+        with h5py.File(src, "r") as a, h5py.File(dst, "a") as b:
+            for ident, key in todo.items():
+                if ident in b:
+                    del b[ident]  # an incomplete leftover under that key
+                a.copy(a[key], b, name=ident)
+    return len(todo)
+
+
 def append_array(path: str | Path, identity: str, array: np.ndarray, name: str = "") -> None:
     """Add one array to a cache file (created if needed) under its identity; marked
     complete last."""

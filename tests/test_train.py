@@ -602,10 +602,11 @@ def test_training_log_keeps_its_columns(tmp_path):
 def test_pseudo_gt_cache_keeps_variants_and_never_reuses_another_input(tmp_path):
     """Entries are stored under their content identity: a second set of options adds its
     own fields next to the first (switching back recomputes nothing), and a changed image
-    file gets a new field, never the old one; files keyed by name (older plloc) still read."""
+    file gets a new field, never the old one; a killed build loses no variant and resumes;
+    files keyed by name (older plloc) still read."""
     import h5py
 
-    from plloc.io import array_index, escape_name, read_arrays
+    from plloc.io import append_array, array_index, escape_name, partial_path, read_arrays
     from plloc.train.pseudo_gt import build_cache, cache_identities, load_fields
 
     imgs = {}
@@ -628,6 +629,18 @@ def test_pseudo_gt_cache_keeps_variants_and_never_reuses_another_input(tmp_path)
     fc = load_fields(imgs, cache, a, workers=1)
     assert len(array_index(cache)) == 5
     assert not np.array_equal(fc["im0"], fa["im0"], equal_nan=True)
+    # a build killed mid-write leaves an unreadable partial file: the rerun starts again from
+    # a copy of the cache, so the cache's other variants survive
+    partial_path(cache).write_bytes(b"not an hdf5 file")
+    load_fields(imgs, cache, PseudoGTConfig(num_warps=2, max_side=96, seed=5), workers=1)
+    assert len(array_index(cache)) == 7 and not partial_path(cache).exists()
+    # a readable partial left by a killed build resumes (its entry is not recomputed), and
+    # entries only the cache holds are merged in before the rename
+    d = PseudoGTConfig(num_warps=2, max_side=96, seed=6)
+    done = np.zeros((64, 96), np.float16)
+    append_array(partial_path(cache), cache_identities(imgs, d)["im1"], done, name="im1")
+    fd = load_fields(imgs, cache, d, workers=1)
+    assert np.array_equal(fd["im1"], done) and len(array_index(cache)) == 9
     # a file from before (entries keyed by escaped name, identity in an attribute) is read
     old = tmp_path / "old.h5"
     want = cache_identities(imgs, a)

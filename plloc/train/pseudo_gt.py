@@ -14,6 +14,7 @@ import json
 import logging
 import multiprocessing
 import os
+import shutil
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -134,14 +135,18 @@ def cache_identities(images: dict[str, Path], conf: PseudoGTConfig) -> dict[str,
     return {n: entry_identity(n, p, conf) for n, p in images.items()}
 
 
-def _one(args) -> tuple[str, np.ndarray]:
+def _one(args) -> tuple[str, str | None, np.ndarray]:
+    """(name, identity of the image it read, or None if the file changed while it was
+    read, field)."""
     name, path, conf = args
     import warnings
 
     warnings.filterwarnings("ignore")
     rng = np.random.default_rng([conf.seed, _seed(name)])
+    before = entry_identity(name, Path(path), conf)
     grey = to_grey_uint8(load_training_image(Path(path), conf.max_side))
-    return name, homographic_df(grey, conf, rng)
+    same = entry_identity(name, Path(path), conf) == before
+    return name, before if same else None, homographic_df(grey, conf, rng)
 
 
 def build_cache(
@@ -156,7 +161,7 @@ def build_cache(
     reused, and is kept next to the new one (switching back to those options recomputes
     nothing; each variant adds its own ~0.2 MB per image; delete the file to clear them).
     """
-    from ..io import append_array, array_index, output_lock, partial_path
+    from ..io import append_array, array_index, h5_readable, merge_arrays, output_lock, partial_path
 
     cache = Path(cache)
     with output_lock(cache):  # two trainers sharing a cache: the second waits, then reads it
@@ -164,8 +169,10 @@ def build_cache(
         if cache.is_file() and set(want.values()) <= set(array_index(cache)):
             return cache
         partial = partial_path(cache)
+        if partial.exists() and not h5_readable(partial):
+            partial.unlink()  # killed mid-write; the cache itself was never touched
         if cache.is_file() and not partial.exists():
-            os.replace(cache, partial)  # a cache missing these images or options: extend it
+            shutil.copyfile(cache, partial)  # extend a copy: the cache stays whole until the rename
         stored = array_index(partial) if partial.is_file() else {}
         todo = [(n, str(p), conf) for n, p in sorted(images.items()) if want[n] not in stored]
         if stored and todo:
@@ -181,10 +188,17 @@ def build_cache(
         if todo:
             # spawn, not fork: the parent may already run numba/torch thread pools
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-                for name, df in pool.map(_one, todo, chunksize=4):
-                    append_array(partial, want[name], df.astype(np.float16), name=name)
+                for name, ident, df in pool.map(_one, todo, chunksize=4):
+                    if ident != want[name]:
+                        raise RuntimeError(
+                            f"{images[name]} changed while its pseudo-GT field was computed; "
+                            "rerun when the training images are no longer being written."
+                        )
+                    append_array(partial, ident, df.astype(np.float16), name=name)
                     bar.update()
         bar.close()
+        if cache.is_file():
+            merge_arrays(cache, partial)  # entries the cache gained meanwhile are kept
         os.replace(partial, cache)
         return cache
 
