@@ -596,18 +596,22 @@ def read_arrays_file(path: str | Path) -> tuple[dict[str, np.ndarray], dict | No
 # were keyed by escaped name stay readable: lookups go through the ``identity`` attribute.
 
 
+def _array_index(h5: h5py.File) -> dict[str, str]:
+    index = {}
+    for k in h5:
+        attrs = h5[k].attrs
+        ident = attrs.get("identity")
+        if attrs.get("complete", False) and ident is not None:
+            index[str(ident)] = k
+    return index
+
+
 def array_index(path: str | Path) -> dict[str, str]:
     """Complete arrays of an array cache file: identity -> dataset key (entries without
     an identity cannot be matched to any input and are ignored)."""
     try:
         with h5py.File(path, "r") as h5:
-            index = {}
-            for k in h5:
-                attrs = h5[k].attrs
-                ident = attrs.get("identity")
-                if attrs.get("complete", False) and ident is not None:
-                    index[str(ident)] = k
-            return index
+            return _array_index(h5)
     except OSError:
         return {}  # unreadable (killed mid-write): treated as empty, rebuilt
 
@@ -624,28 +628,23 @@ def h5_readable(path: str | Path) -> bool:
 def merge_arrays(src: str | Path, dst: str | Path) -> int:
     """Copy into ``dst`` the complete arrays of ``src`` whose identity ``dst`` lacks;
     returns how many."""
-    have, todo = array_index(dst), array_index(src)
-    todo = {i: k for i, k in todo.items() if i not in have}
-    if todo:
-        with h5py.File(src, "r") as a, h5py.File(dst, "a") as b:
-            for ident, key in todo.items():
-                if ident in b:
-                    del b[ident]  # an incomplete leftover under that key
-                a.copy(a[key], b, name=ident)
+    with h5py.File(src, "r") as a, h5py.File(dst, "a") as b:
+        have = _array_index(b)
+        todo = {i: k for i, k in _array_index(a).items() if i not in have}
+        for ident, key in todo.items():
+            if ident in b:
+                del b[ident]  # an incomplete leftover under that key
+            a.copy(a[key], b, name=ident)
     return len(todo)
 
 
 def append_array(path: str | Path, identity: str, array: np.ndarray, name: str = "") -> None:
     """Add one array to a cache file (created if needed) under its identity; marked
-    complete last."""
+    complete last. (A file a killed run left unreadable is the caller's to drop: see
+    ``h5_readable``.)"""
     if not re.fullmatch(r"[0-9a-f]{16,128}", identity):
         raise ValueError(f"an array cache identity must be a hex digest, not {identity!r}")
-    try:
-        h5 = h5py.File(path, "a")
-    except OSError:
-        Path(path).unlink()  # corrupt partial file from a killed run
-        h5 = h5py.File(path, "a")
-    with h5:
+    with h5py.File(path, "a") as h5:
         if identity in h5:
             del h5[identity]
         ds = h5.create_dataset(identity, data=array, compression="gzip", compression_opts=1)
@@ -656,9 +655,8 @@ def append_array(path: str | Path, identity: str, array: np.ndarray, name: str =
 
 def read_arrays(path: str | Path, identities: dict[str, str]) -> dict[str, np.ndarray]:
     """name -> the array stored with ``identities[name]``, for every name given."""
-    index = array_index(path)
     with open_h5(path) as h5:
-        out = {}
+        index, out = _array_index(h5), {}
         for n, ident in identities.items():
             key = index.get(ident)
             if key is None:

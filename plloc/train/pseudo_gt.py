@@ -135,18 +135,16 @@ def cache_identities(images: dict[str, Path], conf: PseudoGTConfig) -> dict[str,
     return {n: entry_identity(n, p, conf) for n, p in images.items()}
 
 
-def _one(args) -> tuple[str, str | None, np.ndarray]:
-    """(name, identity of the image it read, or None if the file changed while it was
-    read, field)."""
-    name, path, conf = args
+def _one(args) -> tuple[str, bool, np.ndarray]:
+    """(name, whether the file still has the identity the build expects once read, field)."""
+    name, path, conf, identity = args
     import warnings
 
     warnings.filterwarnings("ignore")
     rng = np.random.default_rng([conf.seed, _seed(name)])
-    before = entry_identity(name, Path(path), conf)
     grey = to_grey_uint8(load_training_image(Path(path), conf.max_side))
-    same = entry_identity(name, Path(path), conf) == before
-    return name, before if same else None, homographic_df(grey, conf, rng)
+    unchanged = entry_identity(name, Path(path), conf) == identity
+    return name, unchanged, homographic_df(grey, conf, rng)
 
 
 def build_cache(
@@ -174,7 +172,7 @@ def build_cache(
         if cache.is_file() and not partial.exists():
             shutil.copyfile(cache, partial)  # extend a copy: the cache stays whole until the rename
         stored = array_index(partial) if partial.is_file() else {}
-        todo = [(n, str(p), conf) for n, p in sorted(images.items()) if want[n] not in stored]
+        todo = [(n, str(p), conf, want[n]) for n, p in sorted(images.items()) if want[n] not in stored]
         if stored and todo:
             logger.info(
                 "Pseudo-GT cache %s: computing %d field(s) it holds for no image with these "
@@ -188,13 +186,13 @@ def build_cache(
         if todo:
             # spawn, not fork: the parent may already run numba/torch thread pools
             with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-                for name, ident, df in pool.map(_one, todo, chunksize=4):
-                    if ident != want[name]:
+                for name, unchanged, df in pool.map(_one, todo, chunksize=4):
+                    if not unchanged:
                         raise RuntimeError(
                             f"{images[name]} changed while its pseudo-GT field was computed; "
                             "rerun when the training images are no longer being written."
                         )
-                    append_array(partial, ident, df.astype(np.float16), name=name)
+                    append_array(partial, want[name], df.astype(np.float16), name=name)
                     bar.update()
         bar.close()
         if cache.is_file():
