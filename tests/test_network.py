@@ -69,6 +69,44 @@ def test_deform_conv_samples_at_fp32_positions_under_bf16():
     assert err < 0.01  # bf16 rounding of the values only (positions in bf16: about 0.05)
 
 
+def test_bf16_defects_emulated_on_request_only():
+    """``emulate_bf16_defects`` (a training diagnostic) brings back both defects the fixes above
+    removed, whatever the autocast state, and switching it off restores the fp32 outputs."""
+    from plloc.models.upal import emulate_bf16_defects
+
+    h, w = 8, 200
+    cols = torch.arange(w, dtype=torch.float32)
+    x = torch.sin(cols / 7.0).expand(1, 1, h, w).contiguous()
+    offset = torch.zeros(1, 18, h, w)
+    offset[:, 9] = 0.3
+    weight = torch.zeros(1, 1, 3, 3)
+    weight[0, 0, 1, 1] = 1.0
+    want = torch.sin((cols + 0.3) / 7.0)[1:-1]
+    err = lambda got: (got[0, 0, 4, 1:-1] - want).abs().max().item()  # noqa: E731
+    assert err(deform_conv3x3(x, offset, weight)) < 0.005  # linear interpolation of the sine
+    assert err(deform_conv3x3(x, offset, weight, bf16_positions=True)) > 0.02  # positions rounded
+
+    torch.manual_seed(0)
+    net = UPAL().eval()
+    net.keypoint_and_junction_branch.score_head[-1].weight.data *= 10  # logits up to about 12
+    feats = torch.randn(1, 128, 40, 40) * 4
+    with torch.no_grad():
+        ref = net.keypoint_and_junction_branch(feats)
+        emulate_bf16_defects(net)
+        assert all(
+            m.bf16_positions for m in (net.encoder_backbone.block3.conv1, net.encoder_backbone.block4.conv1)
+        )
+        low = net.keypoint_and_junction_branch(feats)
+        emulate_bf16_defects(net, on=False)
+        back = net.keypoint_and_junction_branch(feats)
+    assert torch.equal(back, ref)
+    assert (low - ref).abs().max() < 0.05
+    near_one = (ref > 0.999) & (ref < 1.0)  # fp32 keeps these apart; bf16 rounds them to 1.0
+    assert near_one.sum() > 10
+    assert (low[near_one] == 1.0).all()
+    assert "bf16_scores" not in str(net.state_dict().keys())
+
+
 def test_bilinear_sample_matches_grid_sample():
     feats = torch.randn(5, 9, 11)
     pts = torch.tensor([[0.0, 0.0], [10.0, 8.0], [3.3, 4.7], [-0.5, 2.0], [10.6, 8.9], [-3.0, -3.0]])

@@ -14,13 +14,18 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def deform_conv3x3(x: torch.Tensor, offset: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def deform_conv3x3(
+    x: torch.Tensor, offset: torch.Tensor, weight: torch.Tensor, bf16_positions: bool = False
+) -> torch.Tensor:
     """3x3 deformable convolution, stride 1, padding 1, no bias.
 
     Args:
         x: input, B x C x H x W.
         offset: B x 18 x H x W, (dy, dx) per tap, taps in row-major order.
         weight: Cout x C x 3 x 3.
+        bf16_positions: round the sampling positions and grid coordinates to bf16, as plloc
+            before 2026-12-20 did under autocast (a training diagnostic only; see
+            ``plloc.models.upal.emulate_bf16_defects``).
 
     Returns:
         B x Cout x H x W.
@@ -38,9 +43,11 @@ def deform_conv3x3(x: torch.Tensor, offset: torch.Tensor, weight: torch.Tensor) 
     kx = (k % 3 - 1).to(f32).view(1, 9, 1, 1)
     py = ys + ky + off[:, :, 0]  # B x 9 x H x W
     px = xs + kx + off[:, :, 1]
+    rnd = (lambda t: t.to(torch.bfloat16).to(f32)) if bf16_positions else (lambda t: t)  # noqa: E731
+    py, px = rnd(py), rnd(px)
     # normalise to [-1, 1] with align_corners=True semantics
-    gx = px * (2.0 / max(w - 1, 1)) - 1.0
-    gy = py * (2.0 / max(h - 1, 1)) - 1.0
+    gx = rnd(px * (2.0 / max(w - 1, 1)) - 1.0)
+    gy = rnd(py * (2.0 / max(h - 1, 1)) - 1.0)
     grid = torch.stack([gx, gy], dim=-1).reshape(b, 9 * h, w, 2)
     with torch.autocast(x.device.type, enabled=False):
         sampled = F.grid_sample(x.to(f32), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
@@ -52,6 +59,8 @@ def deform_conv3x3(x: torch.Tensor, offset: torch.Tensor, weight: torch.Tensor) 
 
 class DeformConv3x3(nn.Module):
     """Offset predictor + deformable 3x3 convolution (module names match UPAL/ALIKED)."""
+
+    bf16_positions = False  # training diagnostic only (``emulate_bf16_defects``); not saved
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
@@ -65,7 +74,7 @@ class DeformConv3x3(nn.Module):
         h, w = x.shape[-2:]
         max_offset = max(h, w) / 4.0
         offset = self.offset_conv(x).clamp(-max_offset, max_offset)
-        out = deform_conv3x3(x, offset, self.regular_conv.weight)
+        out = deform_conv3x3(x, offset, self.regular_conv.weight, self.bf16_positions)
         if self.folded_bias is not None:
             out = out + self.folded_bias.view(1, -1, 1, 1).to(out.dtype)
         return out

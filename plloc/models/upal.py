@@ -192,6 +192,8 @@ class Encoder(nn.Module):
 
 
 class KeypointBranch(nn.Module):
+    bf16_scores = False  # training diagnostic only (``emulate_bf16_defects``); not saved
+
     def __init__(self, dim: int = 128):
         super().__init__()
         self.score_head = nn.Sequential(
@@ -214,6 +216,12 @@ class KeypointBranch(nn.Module):
         # pulls onto one spot (76 % of 2048 keypoints on a 1536 x 1024 image had a
         # duplicate within 2 px before this).
         x = self.score_head[0](feats)
+        if self.bf16_scores:  # the defect itself, on purpose (``emulate_bf16_defects``)
+            with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
+                x = x.to(torch.bfloat16) if scale is None else x.to(torch.bfloat16) * scale
+                for layer in self.score_head[1:]:
+                    x = layer(x)
+                return torch.sigmoid(x.to(torch.bfloat16)).float()
         with torch.autocast(device_type=x.device.type, enabled=False):
             x = x.float() if scale is None else x.float() * scale
             for layer in self.score_head[1:]:
@@ -493,6 +501,20 @@ class UPAL(nn.Module):
             y = self.distance_field_branch(fn).float()
             df = DF_RADIUS * torch.exp(-y)
         return DenseOutput(heatmap=heat, features=fn, distance_field=df)
+
+
+def emulate_bf16_defects(net: nn.Module, on: bool = True) -> None:
+    """Reproduce, on purpose, the two bf16 defects that stages 1-3 of the shipped weights were
+    trained with (a training diagnostic, ``emulate_bf16_defects`` in the training config; never
+    used at inference): the score head's 3x3 layers and sigmoid in bf16, which round strong
+    corners to exactly 1.0, and the deformable convolutions' sampling positions in bf16 (a
+    multiple of 0.5 px near pixel 100). Both apply whatever the autocast state. The flags are
+    plain attributes, not in the state dict, so a checkpoint never carries them."""
+    for m in net.modules():
+        if isinstance(m, KeypointBranch):
+            m.bf16_scores = on
+        elif isinstance(m, DeformConv3x3):
+            m.bf16_positions = on
 
 
 def _max_pool(x: torch.Tensor, radius: int) -> torch.Tensor:

@@ -27,6 +27,9 @@ a 1x1 adapter of the student's Fn should give ``feat_teacher``'s Fn (per-pixel c
 the encoder learns what the teacher's score head reads, not only its output. The adapter
 lives in the trainer (its checkpoints' ``train_state``), never in the exported model.
 
+``emulate_bf16_defects`` (a diagnostic) trains with the two bf16 defects that stages 1-3 of the
+shipped weights had, on purpose (``plloc.models.upal.emulate_bf16_defects``).
+
 ``trainable`` limits training to some top-level modules (e.g. only the score head); the
 others keep their weights and BatchNorm statistics.
 
@@ -54,7 +57,15 @@ from ..config import check_choice, check_range, check_types, config_from_dict
 from ..evaluation import point_errors
 from ..io import digest
 from ..matching import match_points
-from ..models.upal import DF_RADIUS, UPAL, dkd, nms_cells, soft_argmax_at, window_patches
+from ..models.upal import (
+    DF_RADIUS,
+    UPAL,
+    dkd,
+    emulate_bf16_defects,
+    nms_cells,
+    soft_argmax_at,
+    window_patches,
+)
 from ..models.weights import load_network, sha256
 from .homography import HomographyParams
 
@@ -140,6 +151,9 @@ class TrainConfig:
     # weights softmax(t / T) to the student's softmax(s / T), T = DKD's temperature, so that
     # the whole local shape of the map (what DKD reads) follows the teacher, not only its mean
     w_kp_kl: float = 0.0
+    # diagnostic: train with the two bf16 defects of the shipped weights' stages 1-3 on purpose
+    # (bf16 score-head sigmoid, bf16 deformable sampling positions; ``emulate_bf16_defects``)
+    emulate_bf16_defects: bool = False
     # feature hint (beyond the paper): 1 - cos(A Fn_student, Fn_teacher) per pixel, A a 1x1 adapter
     w_feat: float = 0.0
     feat_teacher: str | None = None
@@ -485,6 +499,8 @@ class Trainer:
                 )
         torch.manual_seed(conf.seed)
         self.net = UPAL().to(self.device)
+        if conf.emulate_bf16_defects:
+            emulate_bf16_defects(self.net)
         # the feature hint's adapter (trained with the student, not part of the model)
         self.adapter = None
         if conf.w_feat > 0:
