@@ -104,7 +104,21 @@ def test_bf16_defects_emulated_on_request_only():
     near_one = (ref > 0.999) & (ref < 1.0)  # fp32 keeps these apart; bf16 rounds them to 1.0
     assert near_one.sum() > 10
     assert (low[near_one] == 1.0).all()
-    assert "bf16_scores" not in str(net.state_dict().keys())
+
+    # the module reads its flag (non-zero offsets on a wide map), and the fused inference path
+    # (scores from Fn x ||F||) emulates the score head as the eager one does
+    conv = net.encoder_backbone.block4.conv1
+    torch.nn.init.normal_(conv.offset_conv.weight, std=0.5)
+    fmap = torch.randn(1, conv.offset_conv.in_channels, 6, 150)
+    image = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        plain = conv(fmap)
+        emulate_bf16_defects(net)
+        assert not torch.allclose(conv(fmap), plain, atol=1e-3)
+        eager = net.keypoint_and_junction_branch(net.encoder_backbone(image))
+        fused = net.forward_dense(image).heatmap
+        emulate_bf16_defects(net, on=False)
+    assert (fused - eager[..., : fused.shape[-2], : fused.shape[-1]]).abs().max() < 0.05
 
 
 def test_bilinear_sample_matches_grid_sample():

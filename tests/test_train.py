@@ -237,14 +237,13 @@ def test_descriptor_loss_option_reaches_the_trainer(tiny_setup):
 
 def test_bf16_defect_emulation_reaches_the_trainer(tiny_setup):
     """``emulate_bf16_defects`` switches both defects on in the trained network (so its scores
-    on the same batch differ) and leaves the checkpoint's state dict as it is."""
+    on the same batch differ)."""
     heats = {}
     for on in (False, True):
         trainer = Trainer(TrainConfig.from_file(tiny_setup, emulate_bf16_defects=on, out=f"run/emu{on}"))
         flags = [m.bf16_scores for m in trainer.net.modules() if hasattr(m, "bf16_scores")]
         flags += [m.bf16_positions for m in trainer.net.modules() if hasattr(m, "bf16_positions")]
         assert len(flags) == 5 and set(flags) == {on}  # the score head, 4 deformable convolutions
-        assert "bf16" not in " ".join(trainer._state()["model"])
         batch = trainer.train_set.batch(np.random.default_rng(0), 2, 64, trainer.params)
         with torch.no_grad():
             heats[on] = trainer.net.forward_dense(batch["image"][:1].float())

@@ -46,8 +46,9 @@ def deform_conv3x3(
     rnd = (lambda t: t.to(torch.bfloat16).to(f32)) if bf16_positions else (lambda t: t)  # noqa: E731
     py, px = rnd(py), rnd(px)
     # normalise to [-1, 1] with align_corners=True semantics
-    gx = rnd(px * (2.0 / max(w - 1, 1)) - 1.0)
-    gy = rnd(py * (2.0 / max(h - 1, 1)) - 1.0)
+    # (bf16 rounded the product, then the difference: both roundings are reproduced)
+    gx = rnd(rnd(px * (2.0 / max(w - 1, 1))) - 1.0)
+    gy = rnd(rnd(py * (2.0 / max(h - 1, 1))) - 1.0)
     grid = torch.stack([gx, gy], dim=-1).reshape(b, 9 * h, w, 2)
     with torch.autocast(x.device.type, enabled=False):
         sampled = F.grid_sample(x.to(f32), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
