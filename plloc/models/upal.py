@@ -216,17 +216,13 @@ class KeypointBranch(nn.Module):
         # pulls onto one spot (76 % of 2048 keypoints on a 1536 x 1024 image had a
         # duplicate within 2 px before this).
         x = self.score_head[0](feats)
-        if self.bf16_scores:  # the defect itself, on purpose (``emulate_bf16_defects``)
-            with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16):
-                x = x.to(torch.bfloat16) if scale is None else x.to(torch.bfloat16) * scale
-                for layer in self.score_head[1:]:
-                    x = layer(x)
-                return torch.sigmoid(x.to(torch.bfloat16)).float()
-        with torch.autocast(device_type=x.device.type, enabled=False):
-            x = x.float() if scale is None else x.float() * scale
+        # ``bf16_scores`` brings the defect back on purpose (``emulate_bf16_defects``)
+        dt = torch.bfloat16 if self.bf16_scores else torch.float32
+        with torch.autocast(device_type=x.device.type, dtype=torch.bfloat16, enabled=self.bf16_scores):
+            x = x.to(dt) if scale is None else x.to(dt) * scale
             for layer in self.score_head[1:]:
                 x = layer(x)
-            return torch.sigmoid(x)
+            return torch.sigmoid(x.to(dt)).float()
 
 
 def bilinear_sample(feats: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
