@@ -1,0 +1,25 @@
+"""Diagnostics under pipelines/ that the model card's tables rely on."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+import plloc
+
+from .conftest import shared_path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
+
+
+def test_descriptor_cosine_to_teacher():
+    import evaluate_cosine as ec
+
+    image = shared_path("train", "bsds500", "test", f"{ec.BSDS_HOLDOUT[0]}.jpg")
+    teacher = plloc.load_model(shared_path("teachers", "aliked-n32.pth"), device="cpu", precision="fp32")
+    model = plloc.load_model(device="cpu", precision="fp32")
+    # a network against itself: the same keypoints, the same descriptors
+    assert ec.median_cosines(teacher, teacher, [image], None, 256) == pytest.approx([1.0], abs=1e-5)
+    # the distilled student follows its teacher, but not exactly (0.8 on the held-out images)
+    (c,) = ec.median_cosines(model, teacher, [image], None, 256)
+    assert 0.5 < c < 0.97
