@@ -58,6 +58,8 @@ def main() -> None:
     ap.add_argument("--resize", type=int, default=1024, help="long side of the castle-P19 views")
     ap.add_argument("--max-keypoints", type=int, default=1024)
     args = ap.parse_args()
+    if args.max_keypoints < 1 or args.resize < 64:
+        ap.error("--max-keypoints must be at least 1 and --resize at least 64 (pixels).")
     bsds = ev.SHARED / "train" / "bsds500" / "test"
     if not ev.CASTLE.is_dir() or not bsds.is_dir():
         sys.exit(f"validation images not found ({ev.CASTLE}, {bsds}); they come with ../shared/data.")
