@@ -139,15 +139,20 @@ def _warp_matrix(w: int, h: int, angle: float, scale: float, rng: np.random.Gene
     return c @ A @ S @ P @ np.linalg.inv(c)
 
 
-def synthetic_pairs(conf: TrainConfig, seed: int = 11) -> list[tuple]:
+def holdout_images(conf: TrainConfig) -> list[Path]:
+    """The images the training config holds out of training (its ``holdout`` name substrings)."""
     names = find_images(conf.images, exclude=conf.exclude)
     hold = sorted(n for n in names if any(h in n for h in conf.holdout))
     if not hold:
         raise SystemExit(f"The config's holdout {conf.holdout} selects no image.")
+    return [Path(names[n]) for n in hold]
+
+
+def synthetic_pairs(conf: TrainConfig, seed: int = 11) -> list[tuple]:
     rng = np.random.default_rng(seed)
     pairs = []
-    for name in hold:
-        img = cv2.cvtColor(cv2.imread(str(names[name])), cv2.COLOR_BGR2RGB)
+    for path in holdout_images(conf):
+        img = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
         img = cv2.resize(img, None, fx=1.6, fy=1.6, interpolation=cv2.INTER_CUBIC)  # BSDS is 481 px
         h, w = img.shape[:2]
         for angle in ROTATIONS:

@@ -15,11 +15,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
 def test_descriptor_cosine_to_teacher():
     import evaluate_cosine as ec
 
-    image = shared_path("train", "bsds500", "test", f"{ec.BSDS_HOLDOUT[0]}.jpg")
+    image = shared_path("train", "bsds500", "test", "100007.jpg")  # held out of training
     teacher = plloc.load_model(shared_path("teachers", "aliked-n32.pth"), device="cpu", precision="fp32")
     model = plloc.load_model(device="cpu", precision="fp32")
+    ((self_cos,), (c,)) = ec.median_cosines([teacher, model], teacher, [image], None, 256)
     # a network against itself: the same keypoints, the same descriptors
-    assert ec.median_cosines(teacher, teacher, [image], None, 256) == pytest.approx([1.0], abs=1e-5)
+    assert self_cos == pytest.approx(1.0, abs=1e-5)
     # the distilled student follows its teacher, but not exactly (0.8 on the held-out images)
-    (c,) = ec.median_cosines(model, teacher, [image], None, 256)
     assert 0.5 < c < 0.97
