@@ -388,6 +388,38 @@ def test_training_only_the_score_head(tiny_setup, tmp_path):
             Trainer(TrainConfig.from_file(cfg))
 
 
+def test_weight_average(tiny_setup, tmp_path):
+    """``ema_decay``: the kept ``_ema`` checkpoints hold d * previous average + (1 - d) * the
+    trained weights of that step (from an ``init``, the average starts at it), BatchNorm
+    statistics included; the average survives a resume; the held-out check reports both."""
+    Trainer(TrainConfig.from_file(tiny_setup)).train()
+    raw = json.loads(tiny_setup.read_text())
+    raw.update({"init": "run/out/last.pt", "out": "run/ema", "ema_decay": 0.5, "keep_every": 1, "lr": 0.01})
+    cfg = tmp_path / "ema.json"
+    cfg.write_text(json.dumps(raw))
+    init = torch.load(tmp_path / "run" / "out" / "last.pt", weights_only=True)["model"]
+    Trainer(TrainConfig.from_file(cfg)).train()  # 2 steps
+    out = tmp_path / "run" / "ema"
+    load = lambda name: torch.load(out / name, weights_only=True)["model"]  # noqa: E731
+    Trainer(TrainConfig.from_file(cfg, steps=3)).train()  # resumed: one more step
+    avg = init
+    for step in (1, 2, 3):
+        trained, ema = load(f"step_{step:06d}.pt"), load(f"step_{step:06d}_ema.pt")
+        floats = [k for k in trained if trained[k].is_floating_point()]
+        assert any("running_var" in k for k in floats)
+        avg = {k: 0.5 * avg[k] + 0.5 * trained[k] if k in floats else trained[k] for k in trained}
+        for k in trained:
+            torch.testing.assert_close(ema[k], avg[k], rtol=1e-5, atol=1e-6)
+        assert any(not torch.allclose(ema[k], trained[k]) for k in floats)
+    assert "mma3_ema" in (out / "eval.csv").read_text().splitlines()[0].split(",")
+    assert torch.load(out / "step_000003_ema.pt", weights_only=True)["config"]["weights"] == "average"
+    model = plloc.load_model(out / "step_000003_ema.pt", device="cpu", max_keypoints=16)
+    assert len(model.extract(sample_image(96, 64)).keypoints) > 0
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="ema_decay must be in"):
+            Trainer(TrainConfig.from_file(cfg, ema_decay=bad, out="run/bad"))
+
+
 def test_feature_hint(tiny_setup, tmp_path):
     """``w_feat``: the adapter starts at the least-squares fit (the student as its own
     teacher: the identity, cosine 1), the term is logged, the adapter is resumed from the

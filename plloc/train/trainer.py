@@ -30,6 +30,10 @@ lives in the trainer (its checkpoints' ``train_state``), never in the exported m
 ``emulate_bf16_defects`` (a diagnostic) trains with the two bf16 defects that stages 1-3 of the
 shipped weights had, on purpose (``plloc.models.upal.emulate_bf16_defects``).
 
+``ema_decay`` > 0 keeps an exponential moving average of the weights (BatchNorm statistics
+included) next to the trained ones; every kept checkpoint is then also written as
+``step_XXXXXX_ema.pt``, and the held-out check reports both.
+
 ``trainable`` limits training to some top-level modules (e.g. only the score head); the
 others keep their weights and BatchNorm statistics.
 
@@ -179,6 +183,10 @@ class TrainConfig:
     device: str = "auto"
     precision: str = "auto"  # auto: bf16 autocast where supported, fp32 otherwise
     threads: int = 0  # torch CPU threads; 0 = torch's default
+    # exponential moving average of the weights (beyond the paper): after each step
+    # ema = d * ema + (1 - d) * weights; d = ema_decay from an ``init`` (the average starts at the
+    # trained weights), min(ema_decay, (1 + step) / (10 + step)) from random weights; 0: off
+    ema_decay: float = 0.0
     # train only the parameters of these top-level modules (e.g. the score head
     # "keypoint_and_junction_branch"); the others stay frozen, in eval mode. None: all.
     trainable: list[str] | None = None
@@ -222,6 +230,10 @@ class TrainConfig:
         check_range(self.w_df_keep, "w_df_keep", 0.0)
         check_range(self.desc_nce_ignore, "desc_nce_ignore", 0.0)
         check_range(self.w_desc_match, "w_desc_match", 0.0)
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(
+                f"ema_decay must be in [0, 1) (0: no average), got {self.ema_decay}: use e.g. 0.995."
+            )
         if self.desc_match_temperature <= 0:
             raise ValueError(
                 f"desc_match_temperature must be > 0, got {self.desc_match_temperature}: use e.g. 0.05."
@@ -525,7 +537,32 @@ class Trainer:
             **({"feat_teacher_sha256": sha256(Path(conf.feat_teacher))} if conf.w_feat > 0 else {}),
             "images": digest(cache_identities(paths, pconf)),
         }
+        self.ema: dict[str, torch.Tensor] | None = None
         self._resume()
+        if conf.ema_decay > 0 and self.ema is None:
+            self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+
+    # ---- weight average -------------------------------------------------------------
+    @torch.no_grad()
+    def _update_ema(self) -> None:
+        d = self.conf.ema_decay
+        if self.conf.init is None:  # from random weights: do not keep the initialisation for long
+            d = min(d, (1 + self.step) / (10 + self.step))
+        for k, v in self.net.state_dict().items():
+            if v.is_floating_point():
+                self.ema[k].mul_(d).add_(v.detach(), alpha=1 - d)
+            else:  # e.g. BatchNorm's num_batches_tracked
+                self.ema[k].copy_(v)
+
+    @contextlib.contextmanager
+    def _ema_weights(self):
+        """The network holds the averaged weights inside the block, its own ones after it."""
+        own = {k: v.clone() for k, v in self.net.state_dict().items()}
+        self.net.load_state_dict(self.ema)
+        try:
+            yield
+        finally:
+            self.net.load_state_dict(own)
 
     # ---- checkpoints ----------------------------------------------------------------
     def _state(self) -> dict:
@@ -539,6 +576,7 @@ class Trainer:
                 "rng": json.dumps(self.rng.bit_generator.state),
                 "torch_rng": torch.get_rng_state(),
                 **({"adapter": self.adapter.state_dict()} if self.adapter is not None else {}),
+                **({"ema": self.ema} if self.ema is not None else {}),
             },
         }
 
@@ -560,6 +598,10 @@ class Trainer:
         st = ckpt["train_state"]
         if self.adapter is not None and "adapter" in st:
             self.adapter.load_state_dict(st["adapter"])
+        if self.conf.ema_decay > 0:
+            if "ema" not in st:  # cannot happen for a run whose config matches (ema_decay is checked)
+                raise ValueError(f"{last} holds no weight average; delete the run folder to start over.")
+            self.ema = {k: v.to(self.device) for k, v in st["ema"].items()}
         self.opt.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
         self.rng.bit_generator.state = json.loads(st["rng"])
@@ -903,6 +945,8 @@ class Trainer:
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), 10.0)
             self.opt.step()
             self.step += 1
+            if self.ema is not None:
+                self._update_ema()
             vals = {k: v.item() for k, v in loss.items()}
             _append_csv(
                 log_path,
@@ -918,16 +962,25 @@ class Trainer:
             if self.step % conf.ckpt_every == 0 or self.step == conf.steps:
                 self.save()
             if conf.keep_every and self.step % conf.keep_every == 0:
-                _save(
-                    self.out / f"step_{self.step:06d}.pt",
-                    {
-                        "plloc_checkpoint": CHECKPOINT_VERSION,
-                        "model": self.net.state_dict(),
-                        "config": {"train": asdict(self.conf), "step": self.step},
-                    },
-                )
+                kept = {"": self.net.state_dict(), **({"_ema": self.ema} if self.ema is not None else {})}
+                for suffix, sd in kept.items():
+                    _save(
+                        self.out / f"step_{self.step:06d}{suffix}.pt",
+                        {
+                            "plloc_checkpoint": CHECKPOINT_VERSION,
+                            "model": sd,
+                            "config": {
+                                "train": asdict(self.conf),
+                                "step": self.step,
+                                "weights": "average" if suffix else "trained",
+                            },
+                        },
+                    )
             if self.step % conf.eval_every == 0 or self.step == conf.steps:
                 ev = self.evaluate()
+                if self.ema is not None:
+                    with self._ema_weights():
+                        ev["mma3_ema"] = self.evaluate()["mma3"]
                 _append_csv(
                     eval_path, {"step": self.step, **ev, "wall_min": round((time.time() - t_start) / 60, 2)}
                 )
