@@ -394,20 +394,24 @@ def test_weight_average(tiny_setup, tmp_path):
     statistics included; the average survives a resume; the held-out check reports both."""
     Trainer(TrainConfig.from_file(tiny_setup)).train()
     raw = json.loads(tiny_setup.read_text())
-    raw.update({"init": "run/out/last.pt", "out": "run/ema", "ema_decay": 0.5, "keep_every": 1, "lr": 0.01})
+    raw.update({"init": "run/out/last.pt", "out": "run/ema", "ema_decay": 0.75, "keep_every": 1, "lr": 0.01})
     cfg = tmp_path / "ema.json"
     cfg.write_text(json.dumps(raw))
     init = torch.load(tmp_path / "run" / "out" / "last.pt", weights_only=True)["model"]
     Trainer(TrainConfig.from_file(cfg)).train()  # 2 steps
     out = tmp_path / "run" / "ema"
     load = lambda name: torch.load(out / name, weights_only=True)["model"]  # noqa: E731
+    # the held-out check of step 2 evaluated the average and gave the trained weights back
+    assert all(torch.equal(v, load("step_000002.pt")[k]) for k, v in load("last.pt").items())
+    with pytest.raises(ValueError, match="ema_decay"):  # a run is resumed with its own average only
+        Trainer(TrainConfig.from_file(cfg, steps=3, ema_decay=0.5))
     Trainer(TrainConfig.from_file(cfg, steps=3)).train()  # resumed: one more step
     avg = init
     for step in (1, 2, 3):
         trained, ema = load(f"step_{step:06d}.pt"), load(f"step_{step:06d}_ema.pt")
         floats = [k for k in trained if trained[k].is_floating_point()]
         assert any("running_var" in k for k in floats)
-        avg = {k: 0.5 * avg[k] + 0.5 * trained[k] if k in floats else trained[k] for k in trained}
+        avg = {k: 0.75 * avg[k] + 0.25 * trained[k] if k in floats else trained[k] for k in trained}
         for k in trained:
             torch.testing.assert_close(ema[k], avg[k], rtol=1e-5, atol=1e-6)
         assert any(not torch.allclose(ema[k], trained[k]) for k in floats)
@@ -418,6 +422,12 @@ def test_weight_average(tiny_setup, tmp_path):
     for bad in (1.0, -0.1):
         with pytest.raises(ValueError, match="ema_decay must be in"):
             Trainer(TrainConfig.from_file(cfg, ema_decay=bad, out="run/bad"))
+    # from random weights the average warms up: after step 1 it is 2/11 init + 9/11 trained
+    scratch = Trainer(TrainConfig.from_file(tiny_setup, ema_decay=0.99, out="run/scratch", steps=1))
+    start = {k: v.clone() for k, v in scratch.net.state_dict().items()}
+    scratch.train()
+    k = next(k for k, v in start.items() if v.is_floating_point() and "weight" in k)
+    torch.testing.assert_close(scratch.ema[k], 2 / 11 * start[k] + 9 / 11 * scratch.net.state_dict()[k])
 
 
 def test_feature_hint(tiny_setup, tmp_path):

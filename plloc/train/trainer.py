@@ -185,7 +185,7 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads; 0 = torch's default
     # exponential moving average of the weights (beyond the paper): after each step
     # ema = d * ema + (1 - d) * weights; d = ema_decay from an ``init`` (the average starts at the
-    # trained weights), min(ema_decay, (1 + step) / (10 + step)) from random weights; 0: off
+    # init's weights), min(ema_decay, (1 + step) / (10 + step)) from random weights; 0: off
     ema_decay: float = 0.0
     # train only the parameters of these top-level modules (e.g. the score head
     # "keypoint_and_junction_branch"); the others stay frozen, in eval mode. None: all.
