@@ -598,9 +598,7 @@ class Trainer:
         st = ckpt["train_state"]
         if self.adapter is not None and "adapter" in st:
             self.adapter.load_state_dict(st["adapter"])
-        if self.conf.ema_decay > 0:
-            if "ema" not in st:  # cannot happen for a run whose config matches (ema_decay is checked)
-                raise ValueError(f"{last} holds no weight average; delete the run folder to start over.")
+        if self.conf.ema_decay > 0:  # _check_resume refused a run started with another ema_decay
             self.ema = {k: v.to(self.device) for k, v in st["ema"].items()}
         self.opt.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
