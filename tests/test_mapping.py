@@ -233,10 +233,12 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     info = {"mean_reproj": rec.compute_mean_reprojection_error(), "points3D": rec.num_points3D()}
     residual = similarity_residual(A, B)
     assert residual < 0.01, (residual, info)  # metres, over a ~0.7 m camera path
-    # seeded: a rerun on the same features gives the same model (up to threaded arithmetic)
+    # seeded: a rerun on the same features gives the same model up to threaded arithmetic (the
+    # bundle adjustment's threads: 2.9 mm apart once on 2026-12-22, on a 2-core machine; an
+    # unseeded mapper's mirrored model is 0.5 m off)
     again = sfm_run("sfm2").reconstruction
     e2 = {im.name: im.projection_center() for im in again.images.values() if im.has_pose}
-    assert sorted(e2) == names and similarity_residual(np.array([e2[n] for n in names]), A) < 1e-3
+    assert sorted(e2) == names and similarity_residual(np.array([e2[n] for n in names]), A) < 5e-3
 
 
 def test_mapper_attempts_keep_the_best_fit(tmp_path, monkeypatch, caplog):

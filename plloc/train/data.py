@@ -7,6 +7,9 @@ local stretch of the homography, so that it stays a distance in the crop's pixel
 
 from __future__ import annotations
 
+import collections
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -125,6 +128,66 @@ class TrainSet:
                 np.stack([hs[k + 1] @ np.linalg.inv(hs[k]) for k in range(0, len(hs), 2)])
             )
         return out
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """Item k: batch k of a run, drawn from its own generator (seed, k), so that any number of
+    loader processes, and a resumed run, give the same batches (``batch_seeding: "per_step"``)."""
+
+    def __init__(self, train_set: TrainSet, seed: int, batch_size: int, size: int, params, pairs: bool):
+        self.train_set, self.seed, self.args = train_set, seed, (batch_size, size, params, pairs)
+
+    def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
+        batch_size, size, params, pairs = self.args
+        rng = np.random.default_rng([self.seed, 0xBA7C, int(k)])
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)  # OpenCV's warps round differently when split over threads
+        try:
+            return self.train_set.batch(rng, batch_size, size, params, pairs=pairs)
+        finally:
+            cv2.setNumThreads(threads)
+
+
+_WORKER_BATCHES: StepBatches | None = None  # a loader process's dataset
+
+
+def _worker_start(dataset: StepBatches) -> None:
+    global _WORKER_BATCHES
+    torch.set_num_threads(1)
+    _WORKER_BATCHES = dataset
+
+
+def _worker_batch(k: int) -> dict[str, np.ndarray]:
+    # numpy, not tensors: tensors would travel through shared memory (/dev/shm), which a
+    # container may keep small; arrays travel through the pipe
+    return {key: v.numpy() for key, v in _WORKER_BATCHES[k].items()}
+
+
+def step_batches(dataset: StepBatches, start: int, workers: int, ahead: int = 2):
+    """Batches start, start + 1, ... of ``dataset``, built by ``workers`` processes up to
+    ``ahead`` batches per process ahead of their use (in this process when 0). Close the
+    iterator to stop the processes."""
+    if workers == 0:
+        k = start
+        while True:
+            yield dataset[k]
+            k += 1
+    # spawn, not fork: a fork of a process whose thread pools hold a lock can deadlock
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_start, initargs=(dataset,)) as pool:
+        queue = collections.deque(
+            pool.submit(_worker_batch, k) for k in range(start, start + workers * ahead)
+        )
+        k = start + len(queue)
+        try:
+            while True:
+                batch = queue.popleft().result()
+                queue.append(pool.submit(_worker_batch, k))
+                k += 1
+                yield {key: torch.from_numpy(v) for key, v in batch.items()}
+        finally:
+            for f in queue:
+                f.cancel()
 
 
 def long_line_weights(images: dict[str, np.ndarray], lo: float = 0.25, hi: float = 4.0) -> dict[str, float]:

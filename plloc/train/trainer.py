@@ -178,7 +178,7 @@ class TrainConfig:
     image_weighting: str = "uniform"
     eval_every: int = 100
     ckpt_every: int = 50
-    keep_every: int = 0  # also keep a copy of the weights every this many steps (selection)
+    keep_every: int = 0  # also keep a copy of the weights every this many steps and at the last (selection)
     seed: int = 0
     device: str = "auto"
     precision: str = "auto"  # auto: bf16 autocast where supported, fp32 otherwise
@@ -187,6 +187,19 @@ class TrainConfig:
     # ema = d * ema + (1 - d) * weights; d = ema_decay from an ``init`` (the average starts at the
     # init's weights), min(ema_decay, (1 + step) / (10 + step)) from random weights; 0: off
     ema_decay: float = 0.0
+    # how batch k is drawn: "stream": from one generator advanced by every batch (every run up to
+    # cpu_v61); "per_step": from its own generator (seed, k), so that the batches are the same
+    # whatever ``loader_workers`` and whether the run was resumed
+    batch_seeding: str = "stream"
+    # processes that build the batches ahead of the training step (a GPU waits on one process:
+    # a 16-crop batch takes ~0.35 s of CPU); 0: built in the training process. Needs "per_step".
+    loader_workers: int = 0
+    # train for about this many minutes (0: off): after the first steps of the run are timed, the
+    # number of steps (lr schedule included) is fixed so that the run ends within the budget,
+    # capped by ``steps``, and kept by a resume
+    time_budget_min: float = 0.0
+    # processes that compute a missing pseudo-GT cache (0: min(2, CPU count)); results do not depend on it
+    df_workers: int = 0
     # train only the parameters of these top-level modules (e.g. the score head
     # "keypoint_and_junction_branch"); the others stay frozen, in eval mode. None: all.
     trainable: list[str] | None = None
@@ -230,6 +243,20 @@ class TrainConfig:
         check_range(self.w_df_keep, "w_df_keep", 0.0)
         check_range(self.desc_nce_ignore, "desc_nce_ignore", 0.0)
         check_range(self.w_desc_match, "w_desc_match", 0.0)
+        check_choice(self.batch_seeding, ("stream", "per_step"), "batch_seeding")
+        check_range(self.loader_workers, "loader_workers", 0)
+        check_range(self.df_workers, "df_workers", 0)
+        check_range(self.time_budget_min, "time_budget_min", 0.0)
+        if self.loader_workers > 0 and self.batch_seeding != "per_step":
+            raise ValueError(
+                f'loader_workers {self.loader_workers} needs "batch_seeding": "per_step" (batches '
+                "built by several processes cannot follow one generator); add it, or set loader_workers 0."
+            )
+        if self.time_budget_min > 0 and self.warmup < BUDGET_PROBE[1]:
+            raise ValueError(
+                f"time_budget_min needs warmup >= {BUDGET_PROBE[1]} steps (the steps are timed during the "
+                f"warm-up, whose lr does not depend on the number of steps); got warmup {self.warmup}."
+            )
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(
                 f"ema_decay must be in [0, 1) (0: no average), got {self.ema_decay}: use e.g. 0.995."
@@ -244,6 +271,14 @@ class TrainConfig:
             )
         if self.w_feat > 0 and self.feat_teacher is None:
             raise ValueError("w_feat > 0 needs 'feat_teacher' (an ALIKED/UPAL checkpoint) in the config.")
+
+
+# time_budget_min: steps [a, b) of a run's first session are timed (a: past the first steps'
+# one-off costs and the batches the loader processes built before them), and the number of
+# steps is fixed at step b
+BUDGET_PROBE = (50, 100)
+# the share of the budget given to training steps (the rest: held-out checks, checkpoints)
+BUDGET_SHARE = 0.92
 
 
 def _device(name: str) -> torch.device:
@@ -465,7 +500,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         paths = find_images(conf.images, exclude=conf.exclude)
         pconf = PseudoGTConfig(num_warps=conf.df_warps, max_side=conf.df_max_side, seed=conf.df_seed)
-        fields_ = load_fields(paths, conf.df_cache, pconf)
+        fields_ = load_fields(paths, conf.df_cache, pconf, workers=conf.df_workers or None)
         imgs = {n: load_training_image(p, conf.df_max_side) for n, p in paths.items()}
         hold = {n for n in imgs if any(h in n for h in conf.holdout)}
         if not hold or len(hold) == len(imgs):
@@ -538,6 +573,7 @@ class Trainer:
             "images": digest(cache_identities(paths, pconf)),
         }
         self.ema: dict[str, torch.Tensor] | None = None
+        self.budget_steps: int | None = None  # the number of steps time_budget_min fixed
         self._resume()
         if conf.ema_decay > 0 and self.ema is None:
             self.ema = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
@@ -577,6 +613,7 @@ class Trainer:
                 "torch_rng": torch.get_rng_state(),
                 **({"adapter": self.adapter.state_dict()} if self.adapter is not None else {}),
                 **({"ema": self.ema} if self.ema is not None else {}),
+                **({"budget_steps": self.budget_steps} if self.budget_steps is not None else {}),
             },
         }
 
@@ -602,6 +639,11 @@ class Trainer:
             self.ema = {k: v.to(self.device) for k, v in st["ema"].items()}
         self.opt.load_state_dict(st["optimizer"])
         self.step = int(st["step"])
+        if "budget_steps" in st:
+            self.budget_steps = int(st["budget_steps"])
+            if self.conf.steps > self.budget_steps:
+                tqdm.write(f"{last}: time_budget_min fixed this run at {self.budget_steps} steps.")
+            self.conf.steps = min(self.conf.steps, self.budget_steps)
         self.rng.bit_generator.state = json.loads(st["rng"])
         torch.set_rng_state(st["torch_rng"])
         tqdm.write(f"Resumed from {last} at step {self.step}.")
@@ -609,6 +651,7 @@ class Trainer:
     def _check_resume(self, last: Path, stored: dict) -> None:
         """Refuse to continue a run that was started with other options or inputs."""
         free = {"steps", "device", "threads", "eval_every", "ckpt_every", "keep_every", "out", "precision"}
+        free |= {"loader_workers", "df_workers", "time_budget_min"}  # how fast, not what is trained
         defaults = {**asdict(TrainConfig()), **_BEFORE_OPTION}
         old, new = stored.get("train", {}), asdict(self.conf)
         diff = sorted(k for k in new if k not in free and old.get(k, defaults.get(k)) != new[k])
@@ -923,73 +966,123 @@ class Trainer:
             bs = [self.train_set.batch(rng, conf.batch_size, conf.crop, self.params) for _ in range(4)]
             cos = self.fit_adapter([self._to_device(b) for b in bs])
             tqdm.write(f"Feature hint: the least-squares adapter reaches cosine {cos:.3f} to the teacher's.")
+        first, t_probe = self.step, None
+        timed = conf.time_budget_min > 0 and self.budget_steps is None
+        if timed and first + BUDGET_PROBE[1] > conf.warmup:
+            raise ValueError(
+                f"time_budget_min: this run is at step {first}, past the steps of its warm-up "
+                f"({conf.warmup}) in which the budget times it (a run stopped before its steps were fixed, "
+                "or a budget added on resume); resume it with time_budget_min 0 and the steps you want."
+            )
         bar = tqdm(total=conf.steps, initial=self.step, desc="train", unit="step")
-        while self.step < conf.steps:
-            for g in self.opt.param_groups:
-                g["lr"] = lr_at(self.step, conf)
-            batch = self._to_device(
-                self.train_set.batch(
-                    self.rng,
-                    conf.batch_size,
-                    conf.crop,
-                    self.params,
-                    pairs=self._wants_pairs(),
-                )
-            )
-            t0 = time.time()
-            loss = self.losses(batch)
-            self.opt.zero_grad(set_to_none=True)
-            loss["total"].backward()
-            torch.nn.utils.clip_grad_norm_(self.net.parameters(), 10.0)
-            self.opt.step()
-            self.step += 1
-            if self.ema is not None:
-                self._update_ema()
-            vals = {k: v.item() for k, v in loss.items()}
-            _append_csv(
-                log_path,
-                {
-                    "step": self.step,
-                    "lr": lr_at(self.step - 1, conf),
-                    **vals,
-                    "sec": round(time.time() - t0, 3),
-                },
-            )
-            bar.set_postfix({k: f"{v:.3f}" for k, v in vals.items()})
-            bar.update()
-            if self.step % conf.ckpt_every == 0 or self.step == conf.steps:
-                self.save()
-            if conf.keep_every and self.step % conf.keep_every == 0:
-                kept = {"": self.net.state_dict(), **({"_ema": self.ema} if self.ema is not None else {})}
-                for suffix, sd in kept.items():
-                    _save(
-                        self.out / f"step_{self.step:06d}{suffix}.pt",
-                        {
-                            "plloc_checkpoint": CHECKPOINT_VERSION,
-                            "model": sd,
-                            "config": {
-                                "train": asdict(self.conf),
-                                "step": self.step,
-                                "weights": "average" if suffix else "trained",
-                            },
-                        },
-                    )
-            if self.step % conf.eval_every == 0 or self.step == conf.steps:
-                ev = self.evaluate()
+        batches = self._batches()
+        try:
+            while self.step < conf.steps:
+                for g in self.opt.param_groups:
+                    g["lr"] = lr_at(self.step, conf)
+                if self.step - first == BUDGET_PROBE[0]:
+                    t_probe = time.time()
+                batch = self._to_device(next(batches))
+                t0 = time.time()
+                loss = self.losses(batch)
+                self.opt.zero_grad(set_to_none=True)
+                loss["total"].backward()
+                torch.nn.utils.clip_grad_norm_(self.net.parameters(), 10.0)
+                self.opt.step()
+                self.step += 1
                 if self.ema is not None:
-                    with self._ema_weights():
-                        ev["mma3_ema"] = self.evaluate()["mma3"]
+                    self._update_ema()
+                vals = {k: v.item() for k, v in loss.items()}
                 _append_csv(
-                    eval_path, {"step": self.step, **ev, "wall_min": round((time.time() - t_start) / 60, 2)}
+                    log_path,
+                    {
+                        "step": self.step,
+                        "lr": lr_at(self.step - 1, conf),
+                        **vals,
+                        "sec": round(time.time() - t0, 3),
+                    },
                 )
-                tqdm.write(f"step {self.step}: held-out MMA@3px {ev['mma3']:.3f}, DF L1 {ev['df_l1']:.3f}")
-            if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
-                self.save()
-                tqdm.write(f"Stopped after {max_minutes} min at step {self.step}; rerun to resume.")
-                break
-        bar.close()
+                bar.set_postfix({k: f"{v:.3f}" for k, v in vals.items()})
+                bar.update()
+                if timed and self.step - first == BUDGET_PROBE[1]:
+                    per_step = (time.time() - t_probe) / (BUDGET_PROBE[1] - BUDGET_PROBE[0])
+                    self._fix_budget_steps(per_step, t_start)
+                    timed = False
+                    bar.total = conf.steps
+                    bar.refresh()
+                if self.step % conf.ckpt_every == 0 or self.step == conf.steps:
+                    self.save()
+                if conf.keep_every and (self.step % conf.keep_every == 0 or self.step == conf.steps):
+                    self.keep()
+                if self.step % conf.eval_every == 0 or self.step == conf.steps:
+                    ev = self.evaluate()
+                    if self.ema is not None:
+                        with self._ema_weights():
+                            ev["mma3_ema"] = self.evaluate()["mma3"]
+                    wall = round((time.time() - t_start) / 60, 2)
+                    _append_csv(eval_path, {"step": self.step, **ev, "wall_min": wall})
+                    mma, dfl = ev["mma3"], ev["df_l1"]
+                    tqdm.write(f"step {self.step}: held-out MMA@3px {mma:.3f}, DF L1 {dfl:.3f}")
+                if max_minutes is not None and time.time() - t_start > 60 * max_minutes:
+                    self.save()
+                    tqdm.write(f"Stopped after {max_minutes} min at step {self.step}; rerun to resume.")
+                    break
+        finally:
+            batches.close()  # stops the loader processes, also when a step raised
+            bar.close()
         self.save()
         return self.out / "last.pt"
+
+    def keep(self) -> list[Path]:
+        """Keep the current weights (and their average, with ``ema_decay``) as
+        ``step_XXXXXX.pt`` (``step_XXXXXX_ema.pt``), loadable like any checkpoint."""
+        kept = {"": self.net.state_dict(), **({"_ema": self.ema} if self.ema is not None else {})}
+        paths = []
+        for suffix, sd in kept.items():
+            paths.append(self.out / f"step_{self.step:06d}{suffix}.pt")
+            _save(
+                paths[-1],
+                {
+                    "plloc_checkpoint": CHECKPOINT_VERSION,
+                    "model": sd,
+                    "config": {
+                        "train": asdict(self.conf),
+                        "step": self.step,
+                        "weights": "average" if suffix else "trained",
+                    },
+                },
+            )
+        return paths
+
+    def _batches(self):
+        """The training batches from the current step on (``batch_seeding``, ``loader_workers``)."""
+        conf = self.conf
+        args = (conf.batch_size, conf.crop, self.params)
+        if conf.batch_seeding == "stream":
+            while True:
+                yield self.train_set.batch(self.rng, *args, pairs=self._wants_pairs())
+        from .data import StepBatches, step_batches
+
+        dataset = StepBatches(self.train_set, conf.seed, *args, pairs=self._wants_pairs())
+        yield from step_batches(dataset, self.step, conf.loader_workers)
+
+    def _fix_budget_steps(self, sec_per_step: float, t_start: float) -> None:
+        """``time_budget_min``: the number of steps that ends the run within its budget, kept in
+        last.pt (the lr schedule, cosine to ``steps``, depends on it)."""
+        conf = self.conf
+        left = 60 * conf.time_budget_min * BUDGET_SHARE - (time.time() - t_start)
+        self.budget_steps = max(self.step + int(left / sec_per_step), self.step + 1)
+        conf.steps = min(conf.steps, self.budget_steps)
+        if conf.steps <= conf.warmup:
+            tqdm.write(
+                f"Warning: the time budget buys {conf.steps} steps, no more than the warm-up "
+                f"({conf.warmup}): the lr never decays. Give a longer time_budget_min or a shorter warmup."
+            )
+        tqdm.write(
+            f"Time budget {conf.time_budget_min} min: {sec_per_step:.3f} s per step, so {conf.steps} steps "
+            f"in all{' (the steps cap)' if conf.steps < self.budget_steps else ''}."
+        )
+        self.save()
 
 
 def _append_csv(path: Path, row: dict) -> None:

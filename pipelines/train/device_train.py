@@ -1,0 +1,78 @@
+"""The training half of ``device_train.sh run``: a 3-step smoke run of gpu.json, then gpu.json
+within its time_budget_min into $PLLOC_DEVICE_OUT (a file, not stdin: the loader processes are
+spawned and re-import it).
+
+    PLLOC_DEVICE_OUT=DIR [PLLOC_DEVICE_STAGE=.device_stage] \\
+        [PLLOC_DEVICE_OVERRIDES='{"device": "cpu", ...}'] python pipelines/train/device_train.py
+
+PLLOC_DEVICE_STAGE: a copy of ../shared made by ``device_train.sh stage``; the config's paths into
+../shared are read from it instead (../shared does not travel to a lent machine).
+PLLOC_DEVICE_DEADLINE_S (default 540): the whole script ends by then (the device tool's calls
+last at most 600 s), the budgeted run stopping early if the pseudo-GT cache and the smoke run
+took longer than planned; the weights of the step it stopped at are kept either way.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+CONFIG = Path(__file__).with_name("gpu.json")
+SHARED = (CONFIG.parent / ".." / ".." / ".." / "shared").resolve()  # what the config's ../shared means
+
+
+def staged(conf, stage: Path | None):
+    """The config with its paths into ../shared moved into the staged copy."""
+    if stage is None:
+        return conf
+
+    def move(p: str) -> str:
+        return str(stage / "shared" / Path(p).relative_to(SHARED)) if Path(p).is_relative_to(SHARED) else p
+
+    conf.images = [move(p) for p in conf.images]
+    conf.desc_teacher = move(conf.desc_teacher)
+    conf.heat_teachers = [move(p) for p in conf.heat_teachers]
+    return conf
+
+
+def main() -> int:
+    from plloc.train.trainer import TrainConfig, Trainer
+
+    t0 = time.time()
+    out = os.environ.get("PLLOC_DEVICE_OUT")
+    if not out:
+        sys.exit("Set PLLOC_DEVICE_OUT to the run folder (device_train.sh run sets it to $OUT/upal_gpu).")
+    try:
+        extra = json.loads(os.environ.get("PLLOC_DEVICE_OVERRIDES") or "{}")
+        deadline = float(os.environ.get("PLLOC_DEVICE_DEADLINE_S") or 540)
+    except ValueError as e:
+        sys.exit(f"PLLOC_DEVICE_OVERRIDES must be JSON and PLLOC_DEVICE_DEADLINE_S a number: {e}.")
+    stage = os.environ.get("PLLOC_DEVICE_STAGE")
+    stage = Path(stage).resolve() if stage else None
+    if stage is not None and not (stage / "shared").is_dir():
+        sys.exit(f"PLLOC_DEVICE_STAGE={stage} holds no shared/: run 'device_train.sh stage' and carry it.")
+    # (absolute paths: the relative ones of a config are read from its folder)
+    out, smoke_out = Path(out).resolve(), Path("runs/upal_gpu_smoke").resolve()
+    shutil.rmtree(smoke_out, ignore_errors=True)  # a smoke test each call, never a resumed one
+    smoke = {**extra, "steps": 3, "time_budget_min": 0, "eval_every": 3, "keep_every": 0}
+    smoke["out"] = str(smoke_out)
+    smoke["loader_workers"] = min(2, extra.get("loader_workers", 2))
+    Trainer(staged(TrainConfig.from_file(CONFIG, **smoke), stage)).train()
+    print(f"smoke run (pseudo-GT cache included): {time.time() - t0:.0f} s", flush=True)
+    # keep_every beyond the steps: only the last step's weights (and average) are kept
+    conf = staged(TrainConfig.from_file(CONFIG, **{**extra, "out": str(out), "keep_every": 10**9}), stage)
+    trainer = Trainer(conf)
+    left = (deadline - (time.time() - t0)) / 60 - 0.5  # the last held-out check and the saves
+    trainer.train(max_minutes=min(conf.time_budget_min + 1.5, left) if conf.time_budget_min else left)
+    if not (out / f"step_{trainer.step:06d}.pt").is_file():
+        trainer.keep()  # stopped before the last step: keep the weights it reached
+    print(f"done: step {trainer.step} of {trainer.conf.steps}, {time.time() - t0:.0f} s in all", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
