@@ -40,9 +40,9 @@ def staged(conf, stage: Path | None):
 
 
 def main() -> int:
+    t0 = time.time()
     from plloc.train.trainer import TrainConfig, Trainer
 
-    t0 = time.time()
     out = os.environ.get("PLLOC_DEVICE_OUT")
     if not out:
         sys.exit("Set PLLOC_DEVICE_OUT to the run folder (device_train.sh run sets it to $OUT/upal_gpu).")
@@ -67,6 +67,8 @@ def main() -> int:
     conf = staged(TrainConfig.from_file(CONFIG, **{**extra, "out": str(out), "keep_every": 10**9}), stage)
     trainer = Trainer(conf)
     left = (deadline - (time.time() - t0)) / 60 - 0.5  # the last held-out check and the saves
+    if conf.time_budget_min > left:  # the cache and the smoke run took longer: a shorter schedule,
+        conf.time_budget_min = max(left, 0.05)  # not one cut off halfway down its lr
     trainer.train(max_minutes=min(conf.time_budget_min + 1.5, left) if conf.time_budget_min else left)
     if not (out / f"step_{trainer.step:06d}.pt").is_file():
         trainer.keep()  # stopped before the last step: keep the weights it reached

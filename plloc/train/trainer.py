@@ -652,10 +652,12 @@ class Trainer:
         """Refuse to continue a run that was started with other options or inputs."""
         free = {"steps", "device", "threads", "eval_every", "ckpt_every", "keep_every", "out", "precision"}
         free |= {"loader_workers", "df_workers", "time_budget_min"}  # how fast, not what is trained
+        old_inputs = stored.get("inputs")
+        if old_inputs is not None:  # where the inputs lie is free: their contents are compared below
+            free |= {"images", "desc_teacher", "heat_teachers", "feat_teacher", "init", "df_cache"}
         defaults = {**asdict(TrainConfig()), **_BEFORE_OPTION}
         old, new = stored.get("train", {}), asdict(self.conf)
         diff = sorted(k for k in new if k not in free and old.get(k, defaults.get(k)) != new[k])
-        old_inputs = stored.get("inputs")
         if old_inputs is None:
             tqdm.write(f"{last} records no input identity (an older plloc); resuming on the config alone.")
         else:
@@ -968,7 +970,7 @@ class Trainer:
             tqdm.write(f"Feature hint: the least-squares adapter reaches cosine {cos:.3f} to the teacher's.")
         first, t_probe = self.step, None
         timed = conf.time_budget_min > 0 and self.budget_steps is None
-        if timed and first + BUDGET_PROBE[1] > conf.warmup:
+        if timed and conf.warmup < first + BUDGET_PROBE[1] <= conf.steps:
             raise ValueError(
                 f"time_budget_min: this run is at step {first}, past the steps of its warm-up "
                 f"({conf.warmup}) in which the budget times it (a run stopped before its steps were fixed, "
