@@ -77,6 +77,8 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     from .sample import sample_image
 
     out = Path(args.output)
+    if out.is_dir() or not cv2.haveImageWriter(str(out)):
+        raise ValueError(f"Cannot write an image to {out}: give a file name with an image extension (.png).")
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), cv2.cvtColor(sample_image(seed=args.seed), cv2.COLOR_RGB2BGR)):
         raise ValueError(f"Cannot write {out}: use an image extension (.png) in a writable folder.")
@@ -116,6 +118,11 @@ def _cmd_match(args: argparse.Namespace) -> int:
             pairs = exhaustive_pairs(ff.names)
     else:
         pairs = read_pairs(args.pairs)
+    pairs = match.unique_pairs(pairs)  # a pair and its reverse are one pair
+    if not pairs:
+        raise ValueError(
+            f"{args.pairs or args.features} gives no pairs to match; write some with `plloc pairs`."
+        )
     from .runtime import set_threads
 
     set_threads(args.threads)
@@ -142,6 +149,8 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
             if args.sequential:
                 pairs |= set(sequential_pairs(ff.names, args.sequential))
         pairs = sorted(pairs)
+    elif args.retrieval or args.sequential:
+        raise ValueError("--retrieval / --sequential pair images by their features: give --features F.h5.")
     elif args.model:
         from .mapping.colmap import pose_matrix, read_reference
 
@@ -158,43 +167,40 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    import numpy as np
-
+    from .extract import check_features_match_images
     from .image import read_image
-    from .io import read_features, read_matches, validate_matches
+    from .io import FeatureFile, MatchFile, feature_counts
     from .viz import draw_features, draw_matches, save_png
 
     root = Path(args.image_dir)
+    if len(args.names) not in (1, 2):
+        raise ValueError("Give one image name (features) or two (matches).")
+    if len(args.names) == 2 and not args.matches:
+        raise ValueError("Showing a pair needs --matches matches.h5.")
+    with FeatureFile(args.features) as ff:
+        feats = [ff.read(n) for n in args.names]
+        check_features_match_images(ff.entries, root, args.names, args.features)
+        digests = tuple(ff.digest(n) for n in args.names)
+    images = [read_image(root / n) for n in args.names]
+    for n, img, f in zip(args.names, images, feats, strict=True):  # features without a recorded image digest
+        if tuple(f.image_size) != (img.shape[1], img.shape[0]):
+            raise ValueError(
+                f"{args.features} holds features of a {f.image_size[0]} x {f.image_size[1]} image {n!r}, "
+                f"but {root / n} is {img.shape[1]} x {img.shape[0]}: give the --image-dir they were "
+                "extracted from, or extract these images again."
+            )
     if len(args.names) == 1:
-        name = args.names[0]
-        canvas = draw_features(read_image(root / name), read_features(args.features, name), name=name)
-    elif len(args.names) == 2:
-        if not args.matches:
-            raise ValueError("Showing a pair needs --matches matches.h5.")
+        canvas = draw_features(images[0], feats[0], name=args.names[0])
+    else:
         a, b = args.names
         H = None
         if args.homography:
             from .evaluation import load_oxford_homography
 
             H = load_oxford_homography(args.homography)
-        fa, fb = read_features(args.features, a), read_features(args.features, b)
-        m = validate_matches(
-            read_matches(args.matches, a, b),
-            (len(fa.keypoints), len(fa.lines)),
-            (len(fb.keypoints), len(fb.lines)),
-            f"{args.matches} ({a}, {b})",
-        )
-        canvas = draw_matches(
-            read_image(root / a),
-            read_image(root / b),
-            fa,
-            fb,
-            m,
-            H=None if H is None else np.asarray(H),
-            names=(a, b),
-        )
-    else:
-        raise ValueError("Give one image name (features) or two (matches).")
+        with MatchFile(args.matches) as mf:  # refuses matches computed from other features
+            m = mf.get(a, b, feature_counts(feats[0]), feature_counts(feats[1]), digests=digests)
+        canvas = draw_matches(images[0], images[1], feats[0], feats[1], m, H=H, names=(a, b))
     print(f"Picture written to {save_png(args.output, canvas)}")
     return 0
 
@@ -348,12 +354,20 @@ def _cmd_localize(args: argparse.Namespace) -> int:
         raise ValueError("Give --scene NAME (7-Scenes), or --map DIR --queries DIR --intrinsics FILE.")
     if not args.output:
         raise ValueError("Give -o poses.txt (the results file to write).")
-    from .localization import LocalizationMap, localize, write_results
+    from .localization import LocalizationMap, write_results
 
+    if args.depth:
+        raise ValueError("--depth applies to --scene (7-Scenes depth maps); a --map was built without them.")
     cams = read_intrinsics(args.intrinsics)
     qdir = Path(args.queries)
     if not qdir.is_dir():
         raise FileNotFoundError(f"Query folder not found: {qdir}.")
+    absent = sorted(n for n in cams if not (qdir / n).is_file())
+    if absent:
+        raise FileNotFoundError(
+            f"{len(absent)} query image(s) of {args.intrinsics} are not in {qdir}: {absent[:5]}. "
+            "Add the images or remove their lines from the intrinsics file."
+        )
     retrieval = None
     if args.retrieval:
         retrieval = _read_retrieval(args.retrieval)
@@ -365,11 +379,54 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             )
     lmap = LocalizationMap.load(args.map)
     model = _load_model(args)
-    res = localize(model, lmap, {n: qdir / n for n in cams}, cams, retrieval=retrieval, config=conf)
+    res = _localize_resumable(args, model, lmap, {n: qdir / n for n in cams}, cams, retrieval, conf)
     out = write_results(args.output, res)
     ok = sum(r.ok for r in res.values())
     print(f"{ok}/{len(res)} queries localized; poses in {out}, status in {out}.status")
     return 0
+
+
+def _localize_resumable(args, model, lmap, queries, cams, retrieval, conf) -> dict:
+    """``localize`` with a journal next to the output (``<output>.queries.jsonl``): a killed
+    run resumes; an entry is reused only for the same map, model, options, code, query image
+    content, camera and retrieved images (``QueryJournal``)."""
+    import logging
+    from dataclasses import asdict
+
+    from .datasets.localize_7scenes import QueryJournal, pose_code_identity
+    from .io import file_sha256
+    from .localization import localize_variants
+
+    out = Path(args.output)
+    context = {
+        "map": file_sha256(Path(args.map) / "map.json"),
+        "model": model.describe(),
+        "config": asdict(conf),
+        "code": pose_code_identity(),
+    }
+    journal = QueryJournal(out.with_name(out.name + ".queries.jsonl"), context, overwrite=args.overwrite)
+    keys = {
+        n: journal.key(n, q, cams[n], retrieval.get(n) if retrieval else None) for n, q in queries.items()
+    }
+    variants = {"": conf.use_lines}
+    res, todo = {}, {}
+    for n, q in queries.items():
+        done = journal.get(keys[n], variants)
+        if done is None:
+            todo[n] = q
+        else:
+            res[n] = done[""]
+    if len(todo) < len(queries):
+        logging.getLogger(__name__).info(
+            "%d of %d queries resumed from %s (same map, model, options, code and images; --overwrite "
+            "localizes them again)", len(queries) - len(todo), len(queries), journal.path,
+        )  # fmt: skip
+    new = localize_variants(
+        model, lmap, todo, cams, variants, retrieval, conf, on_result=lambda n, r: journal.add(keys[n], r)
+    )
+    res.update(new[""])
+    journal.keep_only(keys.values())
+    return res
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
@@ -514,10 +571,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"plloc {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging (and COLMAP's own log)")
+    # -v after the command name too (``plloc reconstruct ... -v``); SUPPRESS keeps a
+    # command's parser from resetting a -v given before the command name
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="debug logging (and COLMAP's own log)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     def cmd(name, help_):
-        return sub.add_parser(name, help=help_, description=help_, formatter_class=_Formatter)
+        return sub.add_parser(
+            name, help=help_, description=help_, formatter_class=_Formatter, parents=[common]
+        )
 
     p = cmd("extract", "extract points and lines of every image in a folder (features.h5)")
     p.add_argument("image_dir", help="folder of images (searched recursively)")
@@ -644,7 +713,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--overwrite",
         action="store_true",
-        help="with --scene: recompute the cached map features and query results",
+        help="recompute the cached map features (--scene) and query results (--scene, --map)",
     )
     p.add_argument(
         "--no-adaptive-limit",
@@ -717,13 +786,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return args.func(args)
-    except (FileNotFoundError, ValueError, KeyError, RuntimeError, ConnectionError) as e:
+    except OSError as e:  # a missing path, permissions, full disk, ... : one line, not a traceback
+        if not e.errno:  # plloc's own FileNotFoundError / ConnectionError: its message names the fix
+            print(f"plloc {args.command}: error: {e}", file=sys.stderr)
+            return 2
+        where = f": {e.filename}" if getattr(e, "filename", None) else ""
+        print(
+            f"plloc {args.command}: error: {e.strerror or e}{where} "
+            "(check that the path exists, is the one you meant, and is writable for outputs)",
+            file=sys.stderr,
+        )
+        return 2
+    except (ValueError, KeyError, RuntimeError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
         print(f"plloc {args.command}: error: {msg}", file=sys.stderr)
-        return 2
-    except OSError as e:  # permissions, full disk, ... : one line, not a traceback
-        where = f" ({e.filename})" if getattr(e, "filename", None) else ""
-        print(f"plloc {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
     except Terminated:  # SIGTERM (exit_cleanly_on_sigterm); before its base class KeyboardInterrupt
         print("Terminated; rerun the same command to resume.", file=sys.stderr)

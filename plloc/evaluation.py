@@ -19,7 +19,19 @@ def load_oxford_homography(path: str | Path, scale0: float = 1.0, scale1: float 
 
     scale0 / scale1: factors the two images were resized by (coordinates multiplied).
     """
-    H = shift_homography(np.loadtxt(path), 0.5)
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"Homography file not found: {path}.")
+    try:
+        H = np.loadtxt(path, ndmin=2)
+    except ValueError as e:
+        raise ValueError(f"{path} is not a text file of numbers ({e}); give a 3 x 3 homography.") from None
+    if H.shape != (3, 3) or not np.isfinite(H).all() or not np.linalg.cond(H) < 1e12:
+        raise ValueError(
+            f"{path} must hold an invertible 3 x 3 homography of finite numbers (three rows of three), "
+            f"got shape {H.shape}."
+        )
+    H = shift_homography(H, 0.5)
     return np.diag([scale1, scale1, 1.0]) @ H @ np.diag([1 / scale0, 1 / scale0, 1.0])
 
 

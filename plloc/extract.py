@@ -11,6 +11,7 @@ whose content changed is extracted again.
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 
 from tqdm import tqdm
@@ -36,6 +37,27 @@ def list_image_files(image_dir: str | Path) -> list[str]:
     if not names:
         raise ValueError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found under {root}.")
     return names
+
+
+def check_features_match_images(entries: dict, image_dir: str | Path, names, features) -> None:
+    """Refuse features extracted from other image content than the files in ``image_dir``
+    (``entries``: ``plloc.io.feature_entries``; each group records the sha256 of its image
+    file). Groups without that record (converted from hloc) cannot be checked and pass."""
+    image_dir = Path(image_dir)
+    changed = [
+        n
+        for n in names
+        if n in entries
+        and entries[n]["image_sha256"]
+        and (image_dir / n).is_file()
+        and entries[n]["image_sha256"] != file_sha256(image_dir / n)
+    ]
+    if changed:
+        raise ValueError(
+            f"{features} holds features of {len(changed)} image(s) whose files in {image_dir} have other "
+            f"content than the images they were extracted from: {changed[:5]}. Extract these images "
+            "again (`plloc extract` resumes and re-extracts changed images) or give the right --images."
+        )
 
 
 def features_identity(extractor: Extractor) -> dict:
@@ -71,6 +93,10 @@ def run(
     missing = [n for n in names if not (image_dir / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{len(missing)} image(s) not found in {image_dir}: {missing[:5]}")
+    if output.resolve() in {(image_dir / n).resolve() for n in names}:
+        raise ValueError(
+            f"The output {output} is one of the images to extract; give another output path (-o)."
+        )
     failed = []
     identity = features_identity(extractor)
     if pool is not None and extractor.spec is None:
@@ -114,8 +140,18 @@ def run(
                 if name in h5:  # stale features of an image that no longer reads
                     del h5[name]
                 continue
-            write_features(h5, name, extractor.extract(image), image_sha256=sha[name])
+            with warnings.catch_warnings(record=True) as caught:  # said with the image's name
+                warnings.simplefilter("always")
+                feats = extractor.extract(image)
+            for w in caught:
+                logger.warning("%s: %s", name, w.message)
+            write_features(h5, name, feats, image_sha256=sha[name])
             h5.flush()
+        if names and len(failed) == len(names):  # nothing to commit: an empty file is no result
+            raise ValueError(
+                f"None of the {len(names)} image(s) in {image_dir} could be read (see the warnings above); "
+                "fix or replace them."
+            )
     if failed:
         logger.warning("%d image(s) could not be read: %s", len(failed), failed[:5])
     return output

@@ -65,7 +65,9 @@ class ExtractorConfig:
         check_range(self.resize, "resize", MIN_SIDE, allow_none=True)
         check_range(self.max_side, "max_side", MIN_SIDE)
         check_range(self.nms_radius, "nms_radius", 1, 16, allow_none=True)
-        check_range(self.min_line_length, "min_line_length", 0.0)
+        check_range(self.min_line_length, "min_line_length", 0.0, 1e6)
+        # the score map is a sigmoid: a threshold of 1 or more keeps nothing
+        check_range(self.detection_threshold, "detection_threshold", 0.0, 0.999)
 
     @classmethod
     def from_dict(cls, options: dict) -> ExtractorConfig:
@@ -235,7 +237,8 @@ class Extractor:
 
         Args:
             image: H x W x 3 RGB / H x W grey array (uint8, uint16, float in [0, 1]) or a
-                float tensor (H x W, 3 x H x W, 1 x 3 x H x W) in [0, 1].
+                tensor (H x W, 3 x H x W, 1 x 3 x H x W; uint8, uint16 or float in [0, 1]).
+                Values outside those ranges are refused, not clipped.
             max_keypoints, max_lines, resize: override the extractor's config.
             timings: a dict that receives the milliseconds of each stage (profiling).
 
@@ -244,18 +247,20 @@ class Extractor:
         """
         clock = _Clock(timings, self.device)
         c = self.config
-        max_keypoints = c.max_keypoints if max_keypoints is None else max_keypoints
-        max_lines = c.max_lines if max_lines is None else max_lines
-        resize = c.resize if resize is None else resize
+        overrides = {"max_keypoints": max_keypoints, "max_lines": max_lines, "resize": resize}
+        overrides = {k: v for k, v in overrides.items() if v is not None}
+        if overrides:  # validated like the config (a bad value raises ValueError naming it)
+            c = replace(c, **overrides)
+        max_keypoints, max_lines, resize = c.max_keypoints, c.max_lines, c.resize
         rgb = to_float_rgb(image)
         _, h0, w0 = rgb.shape
         if min(h0, w0) < MIN_SIDE:
             warnings.warn(
-                f"Image of {w0}x{h0} px is too small to extract features (< {MIN_SIDE} px).", stacklevel=2
+                f"Image of {w0}x{h0} px is too small to extract features (< {MIN_SIDE} px).", stacklevel=3
             )
             return Features.empty((w0, h0))
         if resize is None and max(h0, w0) > c.max_side:
-            warnings.warn(f"Image of {w0}x{h0} px is resized to {c.max_side} px (max_side).", stacklevel=2)
+            warnings.warn(f"Image of {w0}x{h0} px is resized to {c.max_side} px (max_side).", stacklevel=3)
             resize = c.max_side
         rgb, x, (sx, sy) = self._network_input(rgb, resize)
         _, h, w = rgb.shape

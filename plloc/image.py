@@ -22,6 +22,8 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".
 def read_image(path: str | Path) -> np.ndarray:
     """Read an image file as RGB (H x W x 3) or grey (H x W), keeping its bit depth."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder; give an image file (commands that take folders say so).")
     if not path.is_file():
         raise FileNotFoundError(f"Image not found: {path}. Check the path.")
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -70,7 +72,23 @@ def _check_array(image: np.ndarray) -> np.ndarray:
 def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Convert any accepted input to a float32 tensor 3 x H x W in [0, 1] (CPU)."""
     if isinstance(image, torch.Tensor):
-        t = image.detach().to("cpu", torch.float32)
+        t = image.detach().to("cpu")
+        if t.dtype == torch.uint8:
+            t = t.float() / 255.0
+        elif t.dtype == torch.uint16:
+            t = t.float() / 65535.0
+        elif t.dtype == torch.bool:
+            t = t.float()
+        elif not t.is_floating_point():  # the integer rule of arrays: 8-bit values
+            lo, hi = int(t.min()) if t.numel() else 0, int(t.max()) if t.numel() else 0
+            if lo < 0 or hi > 255:
+                raise ValueError(
+                    f"A {t.dtype} image tensor must hold 8-bit values (0-255), got {lo}-{hi}: pass uint8, "
+                    "uint16 (0-65535) or float in [0, 1]."
+                )
+            t = t.float() / 255.0
+        else:
+            t = t.float()
         if t.ndim == 4:
             if t.shape[0] != 1:
                 raise ValueError(f"Pass one image at a time, got a batch of shape {tuple(t.shape)}.")
@@ -84,6 +102,12 @@ def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
         t = t[:3] if t.shape[0] >= 3 else t.expand(3, -1, -1)
         if not torch.isfinite(t).all():
             raise ValueError("The image tensor holds NaN or inf values.")
+        lo, hi = float(t.min()), float(t.max())
+        if lo < -1e-3 or hi > 1.0 + 1e-3:
+            raise ValueError(
+                f"Float image tensors must be in [0, 1], got values in [{lo:g}, {hi:g}]; divide 8-bit "
+                "values by 255 (or pass a uint8 tensor)."
+            )
         return t.clamp(0, 1).contiguous()
     image = _check_array(np.asarray(image))
     if image.dtype == np.uint8:
@@ -94,10 +118,21 @@ def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
         arr = image.astype(np.float32)
         if not np.isfinite(arr).all():
             raise ValueError("The image holds NaN or inf values.")
-        if arr.max() > 1.0 + 1e-3:
-            raise ValueError("Float images must be in [0, 1]; divide 8-bit values by 255.")
-    elif np.issubdtype(image.dtype, np.integer) or image.dtype == np.bool_:
-        arr = np.clip(image.astype(np.float32), 0, 255) / 255.0
+        if arr.max() > 1.0 + 1e-3 or arr.min() < -1e-3:
+            raise ValueError(
+                f"Float images must be in [0, 1], got values in [{arr.min():g}, {arr.max():g}]; divide "
+                "8-bit values by 255."
+            )
+    elif image.dtype == np.bool_:
+        arr = image.astype(np.float32)
+    elif np.issubdtype(image.dtype, np.integer):
+        lo, hi = int(image.min()), int(image.max())
+        if lo < 0 or hi > 255:
+            raise ValueError(
+                f"An {image.dtype} image must hold 8-bit values (0-255), got {lo}-{hi}: pass uint8, "
+                "uint16 (0-65535) or float in [0, 1]."
+            )
+        arr = image.astype(np.float32) / 255.0
     else:
         raise ValueError(f"Unsupported image dtype {image.dtype}.")
     t = torch.from_numpy(np.ascontiguousarray(arr))

@@ -207,6 +207,28 @@ def output_lock(output: str | Path) -> Iterator[None]:
             os.close(fd)  # releases the lock
 
 
+def refuse_output_is_input(
+    output: str | Path, *inputs: str | Path | None, action: str = "writing it"
+) -> None:
+    """ValueError when ``output`` is one of ``inputs`` (another spelling or a link included):
+    writing it would replace that input."""
+    output = Path(output)
+    for src in inputs:
+        if src is None:
+            continue
+        src = Path(src)
+        same = (
+            os.path.samefile(output, src)
+            if output.exists() and src.exists()
+            else output.resolve() == src.resolve()
+        )
+        if same:
+            raise ValueError(
+                f"The output {output} is the input {src}: {action} would replace it. "
+                "Give another output path (-o)."
+            )
+
+
 @contextmanager
 def stage_file(
     output: str | Path, identity: dict, what: str, overwrite: bool = False, flag: str = "--overwrite", **extra
@@ -221,6 +243,10 @@ def stage_file(
     (``output_lock``).
     """
     output = Path(output)
+    if output.is_dir():
+        raise ValueError(
+            f"The output {output} is a folder; give a file path, e.g. {output / (what + '.h5')}."
+        )
     with output_lock(output):
         partial = partial_path(output)
         output.parent.mkdir(parents=True, exist_ok=True)
@@ -306,13 +332,41 @@ def list_images(h5: h5py.File) -> list[str]:
     return list(feature_entries(h5))
 
 
+def hloc_layout_hint(h5: h5py.File) -> str:
+    """For a features file in hloc's layout (no plloc schema attribute, image groups with
+    ``keypoints`` and ``descriptors`` datasets, as ``plloc convert --from hloc`` reads): a
+    sentence saying so and how to convert it; "" otherwise."""
+    if "schema_version" in h5.attrs:
+        return ""
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Group) and all(
+            isinstance(obj.get(k), h5py.Dataset) for k in ("keypoints", "descriptors")
+        ):
+            return True
+        return None
+
+    if not h5.visititems(visit):
+        return ""
+    return (
+        f"{h5.filename} is a features file in hloc's layout, not plloc's: convert it first with "
+        f"`plloc convert {h5.filename} --from hloc -o FEATURES.h5` (add --lines PLLOC_FEATURES.h5 to "
+        "keep plloc's lines) and pass FEATURES.h5."
+    )
+
+
 def _group(h5: h5py.File, name: str) -> h5py.Group:
     obj = h5.get(name)
     if obj is None or not isinstance(obj, h5py.Group) or "keypoints" not in obj:
         names = list_images(h5)
         hint = f" It holds {len(names)} images, e.g. {names[:3]}." if names else " It holds no image."
+        if not names:
+            hint = f"{hint} {hloc_layout_hint(h5)}".rstrip()
         raise KeyError(f"No features for image '{name}' in {h5.filename}.{hint}")
     if not _is_features_group(obj):
+        hint = hloc_layout_hint(h5)
+        if hint:
+            raise ValueError(hint)
         raise ValueError(
             f"{h5.filename}: the features of '{name}' are incomplete (a killed or older run); "
             "rerun `plloc extract` on the same output to repair it."
@@ -381,7 +435,10 @@ class _StageReader:
         self.h5 = open_h5(self.path)
         if self.h5.attrs.get("schema_version") != SCHEMA_VERSION:
             v = self.h5.attrs.get("schema_version")
+            hint = hloc_layout_hint(self.h5) if self.what == "features" else ""
             self.h5.close()
+            if hint:
+                raise StageMismatch(hint)
             raise StageMismatch(
                 f"{self.path} is a {self.what} file of schema {v}, this plloc reads schema {SCHEMA_VERSION}: "
                 f"rerun {self.producer} with --overwrite."

@@ -20,7 +20,15 @@ from tqdm import tqdm
 
 from .config import check_range, check_types, config_from_dict, option
 from .geometry import sampson_mask
-from .io import FeatureFile, array_digest, match_entries, pair_key, stage_file, write_matches
+from .io import (
+    FeatureFile,
+    array_digest,
+    match_entries,
+    pair_key,
+    refuse_output_is_input,
+    stage_file,
+    write_matches,
+)
 from .matching import (
     LineMatchConfig,
     guided_line_mask,
@@ -129,7 +137,7 @@ def unique_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
 
 def run(
     features: str | Path,
-    pairs: list[tuple[str, str]],
+    pairs: list[tuple[str, str]] | str | Path,
     output: str | Path,
     config: MatchConfig | None = None,
     overwrite: bool = False,
@@ -137,6 +145,9 @@ def run(
     pool=None,
 ) -> Path:
     """Match every pair of images of ``features`` into ``output`` (layout in ``plloc.io``).
+
+    pairs: ``(name0, name1)`` tuples of image names as stored in ``features``, or the path of
+    a pairs file (one ``name0 name1`` per line, as ``plloc pairs`` writes).
 
     fundamentals: ``(name0, name1) -> F`` from known poses, needed when
     ``config.epipolar_threshold`` is set (pose-guided matching); F is part of each pair's
@@ -148,7 +159,22 @@ def run(
     if conf.epipolar_threshold is not None and fundamentals is None:
         raise ValueError("epipolar_threshold needs known poses: pass fundamentals=(name0, name1) -> F.")
     output = Path(output)
+    if isinstance(pairs, (str, Path)):
+        from .pairs import read_pairs
+
+        pairs = read_pairs(pairs)
+    bad = [
+        p
+        for p in pairs
+        if not (isinstance(p, (tuple, list)) and len(p) == 2 and all(isinstance(n, str) for n in p))
+    ]
+    if bad:
+        raise ValueError(
+            f"pairs must be (name0, name1) tuples of image names or a pairs file's path; got {bad[0]!r}. "
+            "Read a pairs file with plloc.pairs.read_pairs or pass its path."
+        )
     pairs = unique_pairs(pairs)
+    refuse_output_is_input(output, features, action="matching")
     with FeatureFile(features) as ff:
         check_pairs(pairs, ff.names, features)
         identity = {"stage": "matches", "matching": conf.to_dict(), "features": ff.identity_digest}

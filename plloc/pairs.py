@@ -38,7 +38,11 @@ def write_pairs(path: str | Path, pairs: list[tuple[str, str]]) -> None:
     for a, b in pairs:
         if any(c.isspace() for c in a + b):
             raise ValueError(f"Image names with whitespace cannot go in a pairs file: {a!r}, {b!r}.")
-    Path(path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")  # a killed run leaves no half-written pairs file
+    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    tmp.replace(path)
 
 
 _BLOCK = 1024  # rows of the pairing matrices at a time: memory linear in the images (N x N: 3.2 GB at 20k)
@@ -60,6 +64,12 @@ def pose_pairs(
     Returns:
         unordered pairs (each once, names in sorted order).
     """
+    from .config import check_range
+
+    check_range(num_neighbors, "num_neighbors", 1)
+    check_range(min_baseline, "min_baseline", 0.0)
+    if not 0 < max_angle <= 180:  # NaN too
+        raise ValueError(f"max_angle must be > 0 and <= 180 (degrees), got {max_angle!r}.")
     names = sorted(cam_from_world)
     if len(names) < 2:
         return []

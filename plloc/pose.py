@@ -104,6 +104,19 @@ def check_camera(camera, image_size: tuple[int, int] | None = None, where: str =
         )
     if not np.isfinite(cam["params"]).all():
         raise ValueError(f"{where}: camera parameters must be finite numbers.")
+    params = np.asarray(cam["params"])
+    focal = params[list(ref.focal_length_idxs())]
+    if (focal <= 0).any():
+        raise ValueError(
+            f"{where}: focal length(s) {focal.tolist()} must be > 0 (COLMAP's {cam['model']} parameters are "
+            f"{ref.params_info})."
+        )
+    cx, cy = params[list(ref.principal_point_idxs())]
+    if not (0 <= cx <= cam["width"] and 0 <= cy <= cam["height"]):
+        raise ValueError(
+            f"{where}: principal point ({cx:g}, {cy:g}) lies outside the {cam['width']} x {cam['height']} "
+            f"image; give it in pixels of this image size (COLMAP's order: {ref.params_info})."
+        )
     if image_size is not None and (cam["width"], cam["height"]) != tuple(int(v) for v in image_size):
         raise ValueError(
             f"{where}: the camera is for {cam['width']} x {cam['height']} images but the image is "

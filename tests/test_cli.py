@@ -93,6 +93,33 @@ def test_cli_errors(tmp_path, random_checkpoint):
     )
     assert proc.returncode == 2 and "Weights file not found" in proc.stderr
     assert "Traceback" not in proc.stderr
+    # an output under a file (not a folder): the OS error in one line, the path and what to check
+    (tmp_path / "plain").write_text("x")
+    proc = plloc_cli("sample", "-o", tmp_path / "plain" / "x.png", check=False)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert str(tmp_path / "plain") in proc.stderr and "check that the path exists" in proc.stderr
+    # an output that is an input (an image, the features) or a folder: refused, the input kept
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    cv2.imwrite(str(imgs / "x.png"), sample_image(64, 64))
+    before = (imgs / "x.png").read_bytes()
+    for out, what in ((imgs / "x.png", "is one of the images"), (imgs, "is a folder")):
+        proc = plloc_cli(
+            "extract", imgs, "-o", out, "--weights", random_checkpoint, "--overwrite", check=False
+        )
+        assert proc.returncode == 2 and what in proc.stderr, proc.stderr
+    assert (imgs / "x.png").read_bytes() == before
+    cv2.imwrite(str(imgs / "y.png"), sample_image(64, 64, seed=1))
+    plloc_cli("extract", imgs, "-o", tmp_path / "f2.h5", "--weights", random_checkpoint)
+    proc = plloc_cli("match", tmp_path / "f2.h5", "--exhaustive", "-o", tmp_path / "." / "f2.h5", check=False)
+    assert proc.returncode == 2 and "is the input" in proc.stderr
+    assert plloc.read_features(tmp_path / "f2.h5", "x.png").image_size == (64, 64)
+    # -v is taken after the command name as well as before it
+    from plloc.cli import build_parser
+
+    assert build_parser().parse_args(["sample", "-v"]).verbose
+    assert build_parser().parse_args(["-v", "sample"]).verbose
+    assert not build_parser().parse_args(["sample"]).verbose
     with pytest.raises(KeyError, match="No features for image 'zzz'"):
         out = tmp_path / "g.h5"
         cv2.imwrite(str(tmp_path / "empty" / "x.png"), sample_image(64, 64))

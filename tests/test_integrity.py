@@ -92,7 +92,7 @@ def test_matches_of_re_extracted_features_are_not_reused(images, tmp_path):
         "show", "c.png", "a/b.png", "--image-dir", images, "--features", feats, "--matches", matches,
         "-o", tmp_path / "p.png", check=False,
     )  # fmt: skip
-    assert proc.returncode == 2 and "invalid matches" in proc.stderr
+    assert proc.returncode == 2 and "computed from other features" in proc.stderr
     plloc_cli("match", feats, "--exhaustive", "-o", matches, "--overwrite")
     with FeatureFile(feats) as ff, MatchFile(matches) as mf:
         for x, y in [("a/b.png", "c.png"), ("a|b.png", "c.png")]:
@@ -229,6 +229,9 @@ def test_options_validate_themselves():
         TrainConfig(w_rel="1").check()
     with pytest.raises(ValueError, match="camera_params must be a sequence of numbers"):
         ReconstructionConfig(camera_model="PINHOLE", camera_params="1,2,3,4")
+    for bad in ((-525.0, 525.0, 32.0, 24.0), (525.0, float("nan"), 32.0, 24.0), (0.0, 0.0, 32.0, 24.0)):
+        with pytest.raises(ValueError, match="finite with focal length"):
+            ReconstructionConfig(camera_model="PINHOLE", camera_params=bad)
     with pytest.raises(ValueError, match="attempts - 1"):
         ReconstructionConfig(seed=2**31 - 2)  # the third run's seed would not fit COLMAP's int
     # numpy scalars are fine
@@ -239,6 +242,17 @@ def test_options_validate_themselves():
         MatchConfig(ratio=np.float32(0.8)),
         TriangulationConfig(num_neighbors=np.int32(5)),
     )
+    # NaN passes every comparison, so a range check that only compares lets it through
+    with pytest.raises(ValueError, match="min_plane_angle"):
+        LiftConfig(min_plane_angle=float("nan"))
+    with pytest.raises(ValueError, match="ratio"):
+        MatchConfig(ratio=np.float32("nan"))
+    with pytest.raises(ValueError, match="point_weight"):
+        LiftConfig(point_weight=-1.0)
+    # every option class the README lists has from_dict, with the list of valid names
+    assert LiftConfig.from_dict({"min_views": 3}).min_views == 3
+    with pytest.raises(ValueError, match="Unknown line lifting option.*valid options"):
+        LiftConfig.from_dict({"min_view": 3})
 
 
 def test_reconstruct_refuses_too_few_readable_images(tmp_path):
@@ -250,6 +264,11 @@ def test_reconstruct_refuses_too_few_readable_images(tmp_path):
     (tmp_path / "b.png").write_bytes(b"not a png")
     with pytest.raises(ValueError, match="Only 1 of the 2 images .* could be read"):
         reconstruct(tmp_path, tmp_path / "out", model=plloc.load_model(max_keypoints=64, device="cpu"))
+    # images of two sizes in one folder: refused with the camera mode to use (COLMAP only said "b.png")
+    cv2.imwrite(str(tmp_path / "b.png"), np.random.default_rng(1).integers(0, 255, (64, 80), np.uint8))
+    model = plloc.load_model(max_keypoints=64, device="cpu")
+    with pytest.raises(ValueError, match=r"a.png \(128 x 96\), b.png \(80 x 64\).*--camera-mode per_image"):
+        reconstruct(tmp_path, tmp_path / "out", model=model)
 
 
 def test_cli_defaults_are_the_library_defaults():
@@ -397,6 +416,19 @@ def test_intrinsics_file_is_validated(tmp_path):
         read_intrinsics(f)
     f.write_text("a.png SIMPLE_RADIAL 640 480 525 320 240 0.01\n")
     assert read_intrinsics(f)["a.png"]["model"] == "SIMPLE_RADIAL"
+    # a negative focal length (a pose rotated by 180 deg) or a principal point off the image
+    # (a wrong size or order) would give a confident wrong pose: refused
+    f.write_text("a.png PINHOLE 640 480 -525 525 320 240\n")
+    with pytest.raises(ValueError, match="focal length.*must be > 0"):
+        read_intrinsics(f)
+    f.write_text("a.png PINHOLE 640 480 525 525 320 2400\n")
+    with pytest.raises(ValueError, match=r"principal point \(320, 2400\) lies outside the 640 x 480"):
+        read_intrinsics(f)
+    with pytest.raises(ValueError, match="focal length"):
+        plloc.estimate_pose(
+            np.zeros((4, 2)), np.ones((4, 3)), {"model": "SIMPLE_PINHOLE", "width": 64, "height": 48,
+                                                "params": [0, 32, 24]},
+        )  # fmt: skip
 
 
 def test_two_writers_of_one_output_take_turns(tmp_path):

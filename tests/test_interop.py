@@ -1,6 +1,7 @@
 """hloc's file layouts: export field by field as hloc reads them, import, round trips."""
 
 import logging
+import os
 
 import h5py
 import numpy as np
@@ -10,7 +11,16 @@ import plloc
 from plloc import extract
 from plloc import match as match_stage
 from plloc.interop import hloc
-from plloc.io import FeatureFile, MatchFile, match_entries, write_features, write_header
+from plloc.io import (
+    FeatureFile,
+    MatchFile,
+    StageMismatch,
+    file_sha256,
+    match_entries,
+    read_features,
+    write_features,
+    write_header,
+)
 from plloc.types import Features
 
 from .test_cli import plloc_cli
@@ -88,8 +98,8 @@ def test_old_and_reversed_pair_names_and_int32(tmp_path, caplog):
     feats = tmp_path / "big.h5"
     with h5py.File(feats, "w") as h5:
         write_header(h5, {"stage": "features", "test": True})
-        write_features(h5, "a.png", big)
-        write_features(h5, "b.png", big)
+        da = write_features(h5, "a.png", big)
+        db = write_features(h5, "b.png", big)
     pm = np.stack([np.arange(n), np.arange(n)[::-1]], 1).astype(np.int32)
     with h5py.File(tmp_path / "mm.h5", "w") as h5:
         write_header(h5, {"stage": "matches"})
@@ -97,13 +107,87 @@ def test_old_and_reversed_pair_names_and_int32(tmp_path, caplog):
                           np.zeros(0, bool))  # fmt: skip
         from plloc.io import write_matches
 
-        write_matches(h5, "a.png", "b.png", m, {"features0": "", "features1": "", "geometry": ""})
+        write_matches(h5, "a.png", "b.png", m, {"features0": da, "features1": db, "geometry": ""})
     with caplog.at_level(logging.WARNING):
         out = hloc.export_matches(tmp_path / "mm.h5", feats, tmp_path / "mm-hloc.h5")
     assert "int32" in caplog.text
     with h5py.File(out, "r") as h5:
         m0 = h5["a.png/b.png"]["matches0"][()]
         assert m0.dtype == np.int32 and m0[0] == n - 1 and m0.max() == n - 1
+
+
+def test_export_matches_refuses_matches_of_other_features(stage_files, tmp_path):
+    """Same image names and keypoint counts, other keypoints: matches0 would index the wrong
+    keypoints, so the matches' feature digests must be those of --features."""
+    feats, matches, pairs = stage_files
+    other = tmp_path / "other.h5"
+    with FeatureFile(feats) as ff, h5py.File(other, "w") as h5:
+        write_header(h5, {"stage": "features", "test": "other"})
+        for name in ff.names:
+            f = ff.read(name)
+            f.keypoints = f.keypoints[::-1].copy()  # same count, other order
+            write_features(h5, name, f)
+    refused = r"matches of \(a/b.png, .*\) were computed from other features than .*other.h5"
+    with pytest.raises(StageMismatch, match=refused):
+        hloc.export_matches(matches, other, tmp_path / "mh.h5")
+    assert not (tmp_path / "mh.h5").exists()
+    proc = plloc_cli(
+        "convert", matches, "--to", "hloc", "--features", other, "-o", tmp_path / "mh.h5", check=False
+    )
+    assert proc.returncode == 2 and "rerun `plloc match`" in proc.stderr and "Traceback" not in proc.stderr
+    hloc.export_matches(matches, feats, tmp_path / "mh.h5")  # its own features: fine
+
+
+def test_convert_refuses_output_that_is_an_input(stage_files, tmp_path):
+    feats, matches, pairs = stage_files
+    hf = hloc.export_features(feats, tmp_path / "h.h5")
+    hm = hloc.export_matches(matches, feats, tmp_path / "hm.h5")
+    os.symlink(feats, tmp_path / "link.h5")
+    before = {p: file_sha256(p) for p in (feats, matches, hf, hm)}
+    calls = [
+        lambda: hloc.export_features(feats, feats),
+        lambda: hloc.export_features(feats, tmp_path / "link.h5"),  # a symlink to the input
+        lambda: hloc.export_features(feats, tmp_path / "x" / ".." / feats.name),  # another spelling
+        lambda: hloc.export_matches(matches, feats, matches),
+        lambda: hloc.export_matches(matches, feats, feats),
+        lambda: hloc.import_features(hf, hf),
+        lambda: hloc.import_features(hf, feats, lines_from=feats),
+        lambda: hloc.import_matches(hm, feats, pairs, hm),
+        lambda: hloc.import_matches(hm, feats, pairs, matches, line_matches_from=matches),
+    ]
+    for call in calls:
+        with pytest.raises(ValueError, match="is the input .*Give another output path"):
+            call()
+    assert before == {p: file_sha256(p) for p in before}
+    proc = plloc_cli("convert", feats, "--to", "hloc", "-o", tmp_path / "link.h5", check=False)
+    assert proc.returncode == 2 and "is the input" in proc.stderr and "Traceback" not in proc.stderr
+    assert file_sha256(feats) == before[feats]
+
+
+def test_hloc_features_where_plloc_features_are_expected(stage_files, tmp_path):
+    feats, matches, pairs = stage_files
+    hf = hloc.export_features(feats, tmp_path / "h.h5")
+    hint = r"hloc's layout.*plloc convert .*h\.h5 --from hloc -o FEATURES\.h5"
+    with pytest.raises(StageMismatch, match=hint):
+        FeatureFile(hf)
+    with pytest.raises(ValueError, match=hint):
+        read_features(hf, "c.png")
+    with pytest.raises(ValueError, match=hint):
+        match_stage.run(hf, pairs, tmp_path / "m.h5")
+    for args in (
+        ("match", hf, "--exhaustive", "-o", tmp_path / "m.h5"),
+        ("pairs", "--features", hf, "--sequential", 1, "-o", tmp_path / "p.txt"),
+    ):
+        proc = plloc_cli(*args, check=False)
+        assert proc.returncode == 2 and "--from hloc" in proc.stderr and "Traceback" not in proc.stderr
+    # plloc files that are not hloc's keep their own messages
+    with h5py.File(tmp_path / "old.h5", "w") as h5:
+        h5.create_group("c.png").create_dataset("keypoints", data=np.zeros((1, 2)))
+    with pytest.raises(StageMismatch, match="schema None") as e:
+        FeatureFile(tmp_path / "old.h5")
+    assert "hloc's layout" not in str(e.value)
+    with pytest.raises(ValueError, match="incomplete"):
+        read_features(tmp_path / "old.h5", "c.png")
 
 
 def test_triangulate_from_hloc_files(tmp_path, random_checkpoint):

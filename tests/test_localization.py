@@ -111,6 +111,13 @@ def test_localize_synthetic_7scenes(tmp_path):
         1024,
     )
     assert "2/2 queries localized" in proc.stdout
+    # a rerun resumes from the journal next to the output (the same poses, nothing localized)
+    first = res.read_text()
+    journal = tmp_path / "poses.txt.queries.jsonl"
+    assert len(journal.read_text().splitlines()) == 2
+    proc = plloc_cli("localize", "--map", out / "map", "--queries", root / "synth", "--intrinsics", intr,
+                     "-o", res, "--max-keypoints", 1024)  # fmt: skip
+    assert "2 of 2 queries resumed" in proc.stderr and res.read_text() == first
     gt = {ln.split()[0]: ln.split()[1:] for ln in poses}
     mine = {ln.split()[0]: np.array(ln.split()[1:], float) for ln in res.read_text().splitlines()}
     for n in names:

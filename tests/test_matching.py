@@ -175,6 +175,20 @@ def test_pairs_from_list_exhaustive_and_poses(tmp_path):
     poses["back"] = np.c_[np.diag([-1.0, 1, -1]), [0, 0, 0]]
     pairs = pose_pairs(poses, num_neighbors=1, max_angle=30)
     assert ("0", "1") in pairs and all("back" not in p for p in pairs)
+    # a negative count once sliced the neighbour list from the end; NaN / 0 deg gave no pairs
+    for kw, what in (
+        ({"num_neighbors": -3}, "num_neighbors"),
+        ({"num_neighbors": 0}, "num_neighbors"),
+        ({"max_angle": float("nan")}, "max_angle"),
+        ({"max_angle": 0.0}, "max_angle"),
+        ({"min_baseline": -1.0}, "min_baseline"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            pose_pairs(poses, **kw)
+    # written in a new folder, through a temp file
+    write_pairs(tmp_path / "new" / "p.txt", pairs)
+    assert read_pairs(tmp_path / "new" / "p.txt") == pairs
+    assert not (tmp_path / "new" / "p.txt.tmp").exists()
 
 
 def test_pose_pairs_in_row_blocks_equal_the_full_matrices():
@@ -254,6 +268,15 @@ def test_match_stage_layout_resume_and_reverse(feature_file, tmp_path):
         match_stage.run(feature_file, [("a.png", "missing.png")], tmp_path / "x.h5")
     with pytest.raises(KeyError, match="No matches"):
         read_matches(out, "a.png", "nothing.png")
+    # a pairs file's path is taken as the CLI takes it; a string that is not one is refused
+    (tmp_path / "pairs.txt").write_text("a.png sub/b.png\nc.png a.png\nsub/b.png c.png\n")
+    match_stage.run(feature_file, tmp_path / "pairs.txt", out)  # all three stored: nothing to do
+    with h5py.File(out, "r") as h5:
+        assert len(list_pairs(h5)) == 3
+    with pytest.raises(FileNotFoundError, match="Pairs file not found"):
+        match_stage.run(feature_file, "a.png c.png", tmp_path / "y.h5")
+    with pytest.raises(ValueError, match="tuples of image names"):
+        match_stage.run(feature_file, ["a.png c.png"], tmp_path / "y.h5")
 
 
 def test_match_and_show_cli(feature_file, tmp_path):
@@ -289,6 +312,31 @@ def test_match_and_show_cli(feature_file, tmp_path):
     assert cv2.imread(str(tmp_path / "one.png")).shape == (120, 160, 3)
     proc = plloc_cli("match", feature_file, "-o", out, check=False)
     assert proc.returncode == 2 and "--pairs FILE or --exhaustive" in proc.stderr
+    # matches drawn with other features (same names and counts), or features on another image,
+    # were drawn without a word: their indices point at other keypoints
+    other = tmp_path / "other.h5"
+    rng = np.random.default_rng(9)
+    with h5py.File(other, "w") as h5:
+        write_header(h5, {"test": True})
+        for name in ["a.png", "sub/b.png", "c.png"]:
+            write_features(h5, name, random_features(rng))
+    args = ["--image-dir", tmp_path / "img", "--matches", out, "-o", pic]
+    proc = plloc_cli("show", "a.png", "sub/b.png", "--features", other, *args, check=False)
+    assert proc.returncode == 2 and "computed from other features" in proc.stderr
+    cv2.imwrite(str(tmp_path / "img" / "c.png"), np.zeros((60, 70), np.uint8))
+    proc = plloc_cli("show", "c.png", "--image-dir", tmp_path / "img", "--features", feature_file, "-o", pic,
+                     check=False)  # fmt: skip
+    assert proc.returncode == 2 and "is 70 x 60" in proc.stderr
+    # a recorded image digest that differs from the file's content is refused by name
+    from plloc.extract import check_features_match_images
+
+    entries = {
+        "c.png": {"digest": "x", "image_sha256": "0" * 64},
+        "a.png": {"digest": "y", "image_sha256": ""},
+    }
+    with pytest.raises(ValueError, match=r"other content .*\['c.png'\]"):
+        check_features_match_images(entries, tmp_path / "img", ["a.png", "c.png"], feature_file)
+    check_features_match_images(entries, tmp_path / "img", ["a.png"], feature_file)  # no digest: passes
 
 
 def test_metrics():

@@ -166,8 +166,16 @@ def test_mismatched_checkpoint_names_keys(tmp_path):
     with pytest.raises(ValueError, match="not a UPAL/ALIKED/plloc checkpoint"):
         load_network(path)
     (tmp_path / "text.pt").write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="Cannot read checkpoint"):
+    with pytest.raises(ValueError, match="Cannot read checkpoint.*not a torch checkpoint file"):
         load_network(tmp_path / "text.pt")
+    (tmp_path / "empty.pt").write_bytes(b"")
+    with pytest.raises(ValueError, match="the file is empty"):
+        load_network(tmp_path / "empty.pt")
+    import pathlib
+
+    torch.save({"model": pathlib.PurePosixPath("a")}, tmp_path / "objects.pt")  # a pickled class
+    with pytest.raises(ValueError, match="holds Python objects"):
+        load_network(tmp_path / "objects.pt")
 
 
 @pytest.mark.parametrize("name,samples", [("aliked-n16.pth", 16), ("aliked-n32.pth", 32)])
@@ -216,6 +224,20 @@ def test_extract_edge_cases(random_checkpoint):
         model.extract(np.full((32, 32), np.nan, np.float32))
     with pytest.raises(ValueError, match="Unsupported image shape"):
         model.extract(np.zeros((4, 32, 32, 3), np.uint8))
+    # tensors: uint8 means 0-255 (it was clamped to [0, 1] as if float: a near-white image);
+    # float outside [0, 1] and integers beyond 8 bits are refused, not clamped
+    grey = rng.integers(0, 255, (48, 40), dtype=np.uint8)
+    want = model.extract(grey)
+    got = model.extract(torch.from_numpy(grey))
+    assert np.array_equal(got.keypoints, want.keypoints) and len(want) > 0
+    with pytest.raises(ValueError, match=r"must be in \[0, 1\], got values in \[0, 25"):
+        model.extract(torch.from_numpy(grey).float())
+    with pytest.raises(ValueError, match="must hold 8-bit values"):
+        model.extract(grey.astype(np.int32) * 256)
+    # per-call overrides are validated like the config
+    for kw in ({"max_keypoints": -1}, {"resize": 0}, {"max_lines": -2}):
+        with pytest.raises(ValueError, match=next(iter(kw))):
+            model.extract(grey, **kw)
     with pytest.raises(ValueError, match="Unknown extractor option"):
         plloc.load_model(random_checkpoint, max_keypoint=3)
 

@@ -25,6 +25,7 @@ from plloc.train.trainer import (
     info_nce,
     info_nce_detected,
     match_distill_loss,
+    train,
     weighted_bce,
 )
 
@@ -687,6 +688,57 @@ def test_bad_training_config(tmp_path):
             TrainConfig.from_file(p)
     p.write_text('{"lr": 1, "steps": 3, "init": null, "desc_nce_detected": true}')  # an int for a float: fine
     assert TrainConfig.from_file(p).lr == 1 and TrainConfig.from_file(p).init is None
+    for text in ("[1, 2]", "3"):  # JSON, but not an object of options
+        p.write_text(text)
+        with pytest.raises(ValueError, match="not an object of options"):
+            TrainConfig.from_file(p)
+    # values the trainer cannot use are refused by check() (before any data is loaded), also
+    # when they come from the command line (--steps, --device are from_file overrides)
+    p.write_text("{}")
+    for over, what in (
+        ({"steps": 0}, "steps must be >= 1"),
+        ({"steps": -5}, "steps must be >= 1"),
+        ({"batch_size": 0}, "batch_size must be >= 1"),
+        ({"batch_size": 3, "w_desc_nce": 0.1}, "batch_size 3 must be even"),  # warp pairs
+        ({"crop": 0}, "crop must be >= 32"),
+        ({"crop": 7}, "crop must be >= 32"),
+        ({"device": "foo"}, "unknown device 'foo'; use cpu, cuda or cuda:N"),
+        ({"device": "cuda:x"}, "unknown device"),
+        ({"time_budget_min": -1.0}, "time_budget_min must be >= 0"),
+    ):
+        with pytest.raises(ValueError, match=what):
+            TrainConfig.from_file(p, **over).check()
+    TrainConfig.from_file(p, steps=1, batch_size=1, crop=32, device="cuda:1").check()  # the smallest
+    for minutes in (-1.0, float("nan")):  # refused before the trainer loads anything
+        with pytest.raises(ValueError, match="max_minutes"):
+            train(TrainConfig.from_file(p), max_minutes=minutes)
+    from .test_cli import plloc_cli
+
+    proc = plloc_cli("train", p, "--steps", "0", check=False)
+    assert proc.returncode == 2 and proc.stderr.strip() == "plloc train: error: steps must be >= 1, got 0."
+
+
+def test_export_refuses_a_bad_checkpoint_and_its_own_input(tmp_path):
+    """export reads only a plloc training checkpoint, and never writes over it (that would drop
+    the training state a run resumes from)."""
+    last = tmp_path / "cp_last.pt"
+    torch.save({"plloc_checkpoint": 1, "model": UPAL().state_dict(), "config": {}, "train_state": {}}, last)
+    (tmp_path / "notes.txt").write_text("not a checkpoint")
+    (tmp_path / "empty.pt").write_bytes(b"")
+    (tmp_path / "f.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(64))
+    torch.save([1, 2], tmp_path / "list.pt")
+    for name in ("notes.txt", "empty.pt", "f.h5", "list.pt"):
+        with pytest.raises(ValueError, match="not a plloc training checkpoint") as e:
+            export_weights(tmp_path / name, tmp_path / "w" / "m.pt")
+        assert "step_*.pt / last.pt" in str(e.value) and "weights_only" not in str(e.value)
+    (tmp_path / "link.pt").symlink_to(last)
+    for out in (last, tmp_path / "." / "cp_last.pt", tmp_path / "link.pt"):
+        with pytest.raises(ValueError, match="is the checkpoint .* itself"):
+            export_weights(last, out)
+    with pytest.raises(ValueError, match="itself"):
+        export_weights(tmp_path / "link.pt", last)
+    assert "train_state" in torch.load(last, weights_only=True)  # untouched
+    assert export_weights(last, tmp_path / "w" / "m.pt").is_file()
 
 
 def test_shipped_training_configs_load_and_point_at_the_project_layout():

@@ -29,8 +29,10 @@ import numpy as np
 from ..io import (
     FeatureFile,
     MatchFile,
+    StageMismatch,
     file_sha256,
     open_h5,
+    refuse_output_is_input,
     stage_file,
     write_features,
     write_matches,
@@ -50,6 +52,10 @@ def names_to_pair_old(name0: str, name1: str) -> str:
     return f"{name0.replace('/', '-')}_{name1.replace('/', '-')}"
 
 
+def _refuse_output_is_input(output: Path, *inputs: str | Path | None) -> None:
+    refuse_output_is_input(output, *inputs, action="converting")
+
+
 # ---- export ---------------------------------------------------------------------------------
 
 
@@ -58,6 +64,7 @@ def export_features(features: str | Path, output: str | Path, as_half: bool = Fa
     import h5py
 
     output = Path(output)
+    _refuse_output_is_input(output, features)
     tmp = output.with_name(output.name + ".partial")
     with FeatureFile(features) as ff, h5py.File(tmp, "w") as out:
         dt = np.float16 if as_half else np.float32
@@ -78,6 +85,7 @@ def export_matches(matches: str | Path, features: str | Path, output: str | Path
     import h5py
 
     output = Path(output)
+    _refuse_output_is_input(output, matches, features)
     tmp = output.with_name(output.name + ".partial")
     wide = False
     with FeatureFile(features) as ff, MatchFile(matches) as mf, h5py.File(tmp, "w") as out:
@@ -85,7 +93,20 @@ def export_matches(matches: str | Path, features: str | Path, output: str | Path
 
         for a, b in match_entries(mf.h5):
             fa, fb = ff.read(a), ff.read(b)
-            m = mf.get(a, b, (len(fa.keypoints), len(fa.lines)), (len(fb.keypoints), len(fb.lines)))
+            try:
+                m = mf.get(
+                    a,
+                    b,
+                    (len(fa.keypoints), len(fa.lines)),
+                    (len(fb.keypoints), len(fb.lines)),
+                    digests=(ff.digest(a), ff.digest(b)),
+                )
+            except StageMismatch:
+                raise StageMismatch(
+                    f"{matches}: the matches of ({a}, {b}) were computed from other features than "
+                    f"{features}; pass the features file they were matched from (--features), or rerun "
+                    f"`plloc match` on {features}."
+                ) from None
             dtype = np.int16
             if len(fb.keypoints) > INT16_MAX:
                 dtype, wide = np.int32, True
@@ -156,6 +177,7 @@ def import_features(
     """hloc features.h5 -> plloc features.h5; lines (and line descriptors) from
     ``lines_from`` (a plloc features file of the same images) when given, else none."""
     hloc_features, output = Path(hloc_features), Path(output)
+    _refuse_output_is_input(output, hloc_features, lines_from)
     identity = {"stage": "features", "source": "hloc", "hloc_sha256": file_sha256(hloc_features)}
     lf = None
     if lines_from is not None:
@@ -225,6 +247,7 @@ def import_matches(
     from ..io import validate_matches
 
     hloc_matches, output = Path(hloc_matches), Path(output)
+    _refuse_output_is_input(output, hloc_matches, features, line_matches_from)
     with FeatureFile(features) as ff:
         identity = {
             "stage": "matches",

@@ -74,6 +74,8 @@ class LineConfig:
             raise ValueError(f"ang_th must be in (0, 180) degrees, got {self.ang_th}.")
         if self.scale <= 0 or self.df_seed_stride < 1 or not 0 < self.df_seed_fraction <= 1:
             raise ValueError("scale must be > 0, df_seed_stride >= 1, df_seed_fraction in (0, 1].")
+        if not 0 <= self.min_length < float("inf"):  # NaN too
+            raise ValueError(f"min_length must be a finite number of pixels >= 0, got {self.min_length}.")
         if self.max_lines is not None and self.max_lines < 0:
             raise ValueError(f"max_lines must be >= 0 or None, got {self.max_lines}.")
 

@@ -46,7 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..config import check_range, check_types
+from ..config import check_range, check_types, config_from_dict
 from ._lines3d_core import best_agreeing, points_near_segments
 
 
@@ -139,6 +139,12 @@ class LiftConfig:
         for name in ("max_reproj", "score_dist"):
             check_range(getattr(self, name), name, 0.0)
         check_range(self.score_overlap, "score_overlap", 0.0, 1.0)
+        check_range(self.min_length_3d, "min_length_3d", 0.0)
+        check_range(self.point_weight, "point_weight", 0.0)
+
+    @classmethod
+    def from_dict(cls, options: dict) -> LiftConfig:
+        return config_from_dict(cls, options, "line lifting")
 
 
 def _ray_plane(origin: np.ndarray, dirs: np.ndarray, plane: np.ndarray) -> np.ndarray:

@@ -95,6 +95,13 @@ class ReconstructionConfig:
                     f"{self.camera_model} takes {len(cam.params)} parameters ({cam.params_info}), "
                     f"got {len(self.camera_params)}."
                 )
+            params = np.asarray(self.camera_params)
+            focal = params[list(cam.focal_length_idxs())]
+            if not np.isfinite(params).all() or (focal <= 0).any():
+                raise ValueError(
+                    f"camera_params must be finite with focal length(s) > 0 ({cam.params_info}), "
+                    f"got {list(self.camera_params)}."
+                )
 
     @classmethod
     def from_dict(cls, options: dict) -> ReconstructionConfig:
@@ -198,6 +205,21 @@ def reconstruct(
             "reconstruction needs at least two (fix or remove the unreadable files)."
         )
     names = readable
+    if conf.camera_mode in ("single", "per_folder"):  # one camera for images of different sizes
+        with FeatureFile(feats) as ff:
+            sizes = {n: tuple(int(v) for v in ff.read(n).image_size) for n in names}
+        groups: dict[str, dict] = {}
+        for n in names:
+            key = "" if conf.camera_mode == "single" else str(Path(n).parent)
+            groups.setdefault(key, {}).setdefault(sizes[n], n)
+        mixed = next((g for g in groups.values() if len(g) > 1), None)
+        if mixed is not None:
+            shown = ", ".join(f"{n} ({w} x {h})" for (w, h), n in list(mixed.items())[:3])
+            raise ValueError(
+                f"camera_mode {conf.camera_mode!r} gives images of different sizes one camera: {shown}. "
+                "Use --camera-mode per_image (or auto), or put images of one camera in their own folder "
+                "(per_folder)."
+            )
     if conf.pairs == "exhaustive" or (
         conf.pairs == "auto" and auto_pairs_exhaustive(len(names), conf.num_matched)
     ):

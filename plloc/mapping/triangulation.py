@@ -421,6 +421,8 @@ def triangulate_scene(
         feats = Path(features)
     with FeatureFile(feats) as ff:
         unreadable = sorted(set(names) - set(ff.entries))
+        if features is not None:  # given by the caller: made from these images?
+            extract.check_features_match_images(ff.entries, images, names, feats)
     if unreadable:
         raise ValueError(
             f"{len(unreadable)} image(s) of the model could not be read: {unreadable[:5]}. "

@@ -128,8 +128,12 @@ def load_network(weights: str | Path | None, with_sha256: bool = False):
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for bad files
         first = str(e).strip().splitlines()[-1] if str(e).strip() else ""
-        if "weights_only" in str(e) or "Unsupported global" in str(e):
+        if "Unsupported global" in str(e):
             first = "it holds Python objects, not only tensors (plloc loads weights safely and refuses it)"
+        elif path.stat().st_size == 0:
+            first = "the file is empty"
+        elif "weights_only" in str(e) or isinstance(e, (KeyError, EOFError)):
+            first = "not a torch checkpoint file"  # (torch's own text suggests weights_only=False)
         raise ValueError(
             f"Cannot read checkpoint {path}: {type(e).__name__}: {first[:160]}. "
             "Pass a plloc checkpoint, the official upal.tar or an ALIKED .pth."

@@ -213,6 +213,11 @@ class TrainConfig:
             raw = json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"Training config {path} is not valid JSON: {e}.") from None
+        if not isinstance(raw, dict):
+            raise ValueError(
+                f"Training config {path} holds a JSON {type(raw).__name__}, not an object of options: "
+                'write it as {"option": value, ...} (e.g. {"steps": 2000}).'
+            )
         raw.update({k: v for k, v in overrides.items() if v is not None})
         conf = cls.from_dict(raw)
         base = path.resolve().parent
@@ -233,6 +238,20 @@ class TrainConfig:
         """Refuse option values the trainer cannot use (without loading any data)."""
         check_types(self)
         _check_trainable(self.trainable)
+        _device(self.device, check_available=False)  # a misspelt device fails before the data
+        check_range(self.steps, "steps", 1)
+        check_range(self.batch_size, "batch_size", 1)
+        if _wants_pairs(self) and self.batch_size % 2:
+            raise ValueError(
+                f"batch_size {self.batch_size} must be even: the losses on warp pairs (w_desc_nce, w_reproj, "
+                "w_rel, w_desc_match, desc_cross_target) train on pairs of crops; use e.g. "
+                f"{self.batch_size + 1}."
+            )
+        if self.crop < MIN_CROP:
+            raise ValueError(
+                f"crop must be >= {MIN_CROP} px (the encoder downsamples {MIN_CROP}x: a smaller crop is "
+                f"mostly padding at its coarsest level), got {self.crop}: use e.g. 256."
+            )
         check_choice(self.crop_aspect, ("output", "source"), "crop_aspect")
         check_choice(self.desc_loss, ("l1", "cos"), "desc_loss")
         check_choice(self.image_weighting, ("uniform", "long_lines"), "image_weighting")
@@ -281,10 +300,36 @@ BUDGET_PROBE = (50, 100)
 BUDGET_SHARE = 0.92
 
 
-def _device(name: str) -> torch.device:
+# the smallest training crop: the encoder's coarsest level is 1/32 of the crop
+MIN_CROP = 32
+
+
+def _device(name: str, check_available: bool = True) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"unknown device {name!r}; use cpu, cuda or cuda:N (or auto).")
+    if check_available and dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} was asked for but CUDA is not available; use cpu or auto.")
+    return dev
+
+
+def _check_max_minutes(max_minutes: float | None) -> None:
+    if max_minutes is not None and not max_minutes >= 0:  # (NaN too)
+        raise ValueError(
+            f"max_minutes (--max-minutes) must be >= 0, got {max_minutes}: give the minutes after which "
+            "training stops and checkpoints, or leave it out for no limit."
+        )
+
+
+def _wants_pairs(conf: TrainConfig) -> bool:
+    """Whether the losses need batches of warp pairs (crops 2k and 2k+1 of one image)."""
+    cross = conf.desc_cross_target and (conf.w_desc > 0 or conf.w_desc_match > 0)
+    return conf.w_desc_nce > 0 or conf.w_reproj > 0 or conf.w_rel > 0 or conf.w_desc_match > 0 or cross
 
 
 def _autocast(device: torch.device, precision: str):
@@ -702,9 +747,7 @@ class Trainer:
         return torch.stack(heats).amax(0), fn, hint
 
     def _wants_pairs(self) -> bool:
-        c = self.conf
-        cross = c.desc_cross_target and self._wants_teacher_descs()
-        return c.w_desc_nce > 0 or c.w_reproj > 0 or c.w_rel > 0 or c.w_desc_match > 0 or cross
+        return _wants_pairs(self.conf)
 
     def _wants_teacher_descs(self) -> bool:
         return self.conf.w_desc > 0 or self.conf.w_desc_match > 0
@@ -957,6 +1000,7 @@ class Trainer:
 
     # ---- loop ---------------------------------------------------------------------------
     def train(self, max_minutes: float | None = None) -> Path:
+        # (no range check here: a caller whose deadline has passed gives <= 0, one step then)
         conf = self.conf
         self._train_mode()
         if self.device.type == "cpu":
@@ -1117,6 +1161,7 @@ def _append_csv(path: Path, row: dict) -> None:
 
 
 def train(conf: TrainConfig, max_minutes: float | None = None) -> Path:
+    _check_max_minutes(max_minutes)  # before the pseudo-GT and teachers are loaded
     return Trainer(conf).train(max_minutes)
 
 
@@ -1125,17 +1170,36 @@ def export_weights(checkpoint: str | Path, output: str | Path, note: dict | None
     checkpoint, output = Path(checkpoint), Path(output)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"Checkpoint not found: {checkpoint}.")
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    if "model" not in ckpt:
-        raise ValueError(f"{checkpoint} is not a plloc training checkpoint (no 'model').")
-    sd = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    if (output.exists() and os.path.samefile(checkpoint, output)) or output.resolve() == checkpoint.resolve():
+        raise ValueError(
+            f"Output {output} is the checkpoint {checkpoint} itself: exporting over it would drop its "
+            "training state (no resume); give another output name, e.g. -o plloc_upal.pt."
+        )
+    fix = "pass a step_*.pt / last.pt written by plloc train"
+    try:
+        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for bad files (as load_network)
+        if checkpoint.stat().st_size == 0:
+            why = "the file is empty"
+        elif "Unsupported global" in str(e):
+            why = "it holds Python objects, not only tensors, and plloc loads checkpoints safely"
+        else:  # (torch's text for a foreign file suggests weights_only=False: not shown)
+            detail = "" if "weights_only" in str(e) or not str(e).strip() else f": {str(e).strip()[:80]}"
+            why = f"not a torch checkpoint file, {type(e).__name__}{detail}"
+        raise ValueError(f"{checkpoint} is not a plloc training checkpoint ({why}); {fix}.") from None
+    model = ckpt.get("model") if isinstance(ckpt, dict) else None
+    if not isinstance(model, dict) or not all(isinstance(v, torch.Tensor) for v in model.values()):
+        raise ValueError(f"{checkpoint} is not a plloc training checkpoint (no 'model' state dict); {fix}.")
+    sd = {k: v.half() if v.is_floating_point() else v for k, v in model.items()}
     cfg = dict(ckpt.get("config", {}))
     cfg.update(note or {})
     output.parent.mkdir(parents=True, exist_ok=True)
     _save(output, {"plloc_checkpoint": CHECKPOINT_VERSION, "model": sd, "config": cfg})
     sums = output.parent / "SHA256SUMS"
     lines = [
-        ln for ln in (sums.read_text().splitlines() if sums.is_file() else []) if not ln.endswith(output.name)
+        ln
+        for ln in (sums.read_text().splitlines() if sums.is_file() else [])
+        if ln.split("  ", 1)[-1] != output.name  # "<sha256>  <name>": this file's old line only
     ]
     lines.append(f"{sha256(output)}  {output.name}")
     sums.write_text("\n".join(lines) + "\n")
