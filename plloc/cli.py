@@ -120,8 +120,8 @@ def _cmd_match(args: argparse.Namespace) -> int:
         pairs = read_pairs(args.pairs)
     pairs = match.unique_pairs(pairs)  # a pair and its reverse are one pair
     if not pairs:
-        raise ValueError(
-            f"{args.pairs or args.features} gives no pairs to match; write some with `plloc pairs`."
+        logging.getLogger(__name__).warning(
+            "%s gives no pairs to match: the matches file will be empty.", args.pairs or args.features
         )
     from .runtime import set_threads
 
@@ -169,7 +169,7 @@ def _cmd_pairs(args: argparse.Namespace) -> int:
 def _cmd_show(args: argparse.Namespace) -> int:
     from .extract import check_features_match_images
     from .image import read_image
-    from .io import FeatureFile, MatchFile, feature_counts
+    from .io import FeatureFile, MatchFile, StageMismatch, feature_counts
     from .viz import draw_features, draw_matches, save_png
 
     root = Path(args.image_dir)
@@ -179,7 +179,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
         raise ValueError("Showing a pair needs --matches matches.h5.")
     with FeatureFile(args.features) as ff:
         feats = [ff.read(n) for n in args.names]
-        check_features_match_images(ff.entries, root, args.names, args.features)
+        check_features_match_images(ff.entries, root, args.names, args.features, flag="--image-dir")
         digests = tuple(ff.digest(n) for n in args.names)
     images = [read_image(root / n) for n in args.names]
     for n, img, f in zip(args.names, images, feats, strict=True):  # features without a recorded image digest
@@ -199,7 +199,14 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
             H = load_oxford_homography(args.homography)
         with MatchFile(args.matches) as mf:  # refuses matches computed from other features
-            m = mf.get(a, b, feature_counts(feats[0]), feature_counts(feats[1]), digests=digests)
+            try:
+                m = mf.get(a, b, feature_counts(feats[0]), feature_counts(feats[1]), digests=digests)
+            except StageMismatch:
+                raise ValueError(
+                    f"{args.matches}: the matches of ({a}, {b}) were computed from other features than "
+                    f"{args.features}; pass the --features they were matched from, or match these features "
+                    "again (`plloc match` with another -o, or --overwrite)."
+                ) from None
         canvas = draw_matches(images[0], images[1], feats[0], feats[1], m, H=H, names=(a, b))
     print(f"Picture written to {save_png(args.output, canvas)}")
     return 0
@@ -362,12 +369,6 @@ def _cmd_localize(args: argparse.Namespace) -> int:
     qdir = Path(args.queries)
     if not qdir.is_dir():
         raise FileNotFoundError(f"Query folder not found: {qdir}.")
-    absent = sorted(n for n in cams if not (qdir / n).is_file())
-    if absent:
-        raise FileNotFoundError(
-            f"{len(absent)} query image(s) of {args.intrinsics} are not in {qdir}: {absent[:5]}. "
-            "Add the images or remove their lines from the intrinsics file."
-        )
     retrieval = None
     if args.retrieval:
         retrieval = _read_retrieval(args.retrieval)
@@ -404,6 +405,7 @@ def _localize_resumable(args, model, lmap, queries, cams, retrieval, conf) -> di
         "config": asdict(conf),
         "code": pose_code_identity(),
     }
+    out.parent.mkdir(parents=True, exist_ok=True)
     journal = QueryJournal(out.with_name(out.name + ".queries.jsonl"), context, overwrite=args.overwrite)
     keys = {
         n: journal.key(n, q, cams[n], retrieval.get(n) if retrieval else None) for n, q in queries.items()
@@ -602,7 +604,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-length", type=float, default=0.0, help="shortest segment kept (px)")
     p.set_defaults(func=_cmd_lines)
 
-    p = cmd("pairs", "write a pairs file (exhaustive, or from the poses of a COLMAP model)")
+    p = cmd(
+        "pairs", "write a pairs file (exhaustive, from the poses of a COLMAP model, by retrieval or sequence)"
+    )
     p.add_argument("-o", "--output", required=True, help="pairs.txt to write ('name0 name1' per line)")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--image-dir", help="exhaustive pairs of the images in this folder")

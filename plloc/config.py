@@ -118,7 +118,9 @@ def add_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[str, ...]
         flag = meta.get("flag") or "--" + f.name.replace("_", "-")
         if base is bool:
             if default:
-                group.add_argument("--no-" + flag[2:], dest=f.name, action="store_false", help=meta["help"])
+                # the help says what the option does when on; this flag turns it off
+                help_ = f"turns off (on by default): {meta['help']}"
+                group.add_argument("--no-" + flag[2:], dest=f.name, action="store_false", help=help_)
             else:
                 group.add_argument(flag, dest=f.name, action="store_true", help=meta["help"])
             continue

@@ -39,7 +39,9 @@ def list_image_files(image_dir: str | Path) -> list[str]:
     return names
 
 
-def check_features_match_images(entries: dict, image_dir: str | Path, names, features) -> None:
+def check_features_match_images(
+    entries: dict, image_dir: str | Path, names, features, flag: str = "--images"
+) -> None:
     """Refuse features extracted from other image content than the files in ``image_dir``
     (``entries``: ``plloc.io.feature_entries``; each group records the sha256 of its image
     file). Groups without that record (converted from hloc) cannot be checked and pass."""
@@ -56,7 +58,7 @@ def check_features_match_images(entries: dict, image_dir: str | Path, names, fea
         raise ValueError(
             f"{features} holds features of {len(changed)} image(s) whose files in {image_dir} have other "
             f"content than the images they were extracted from: {changed[:5]}. Extract these images "
-            "again (`plloc extract` resumes and re-extracts changed images) or give the right --images."
+            f"again (`plloc extract` resumes and re-extracts changed images) or give the right {flag}."
         )
 
 

@@ -248,7 +248,11 @@ class Extractor:
         clock = _Clock(timings, self.device)
         c = self.config
         overrides = {"max_keypoints": max_keypoints, "max_lines": max_lines, "resize": resize}
-        overrides = {k: v for k, v in overrides.items() if v is not None}
+        overrides = {  # (an integral float, e.g. 640.0, is the integer it spells)
+            k: int(v) if isinstance(v, float) and v.is_integer() else v
+            for k, v in overrides.items()
+            if v is not None
+        }
         if overrides:  # validated like the config (a bad value raises ValueError naming it)
             c = replace(c, **overrides)
         max_keypoints, max_lines, resize = c.max_keypoints, c.max_lines, c.resize

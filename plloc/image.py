@@ -69,6 +69,23 @@ def _check_array(image: np.ndarray) -> np.ndarray:
     return image
 
 
+# Float images are in [0, 1]; bicubic / Lanczos resampling overshoots by a few percent (clamped).
+# Beyond these bounds the values are on another scale: 0-255, or mean / std normalised.
+FLOAT_RANGE = (-0.25, 1.25)
+
+
+def _check_float_range(lo: float, hi: float, what: str) -> None:
+    if lo < FLOAT_RANGE[0]:  # (first: a normalised image also reaches past 1)
+        raise ValueError(
+            f"{what} must be in [0, 1], got values down to {lo:g}: pass the image itself, not one "
+            "normalised by a mean and standard deviation."
+        )
+    if hi > FLOAT_RANGE[1]:
+        raise ValueError(
+            f"{what} must be in [0, 1], got values up to {hi:g}: divide 8-bit values by 255 (or pass uint8)."
+        )
+
+
 def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Convert any accepted input to a float32 tensor 3 x H x W in [0, 1] (CPU)."""
     if isinstance(image, torch.Tensor):
@@ -102,12 +119,7 @@ def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
         t = t[:3] if t.shape[0] >= 3 else t.expand(3, -1, -1)
         if not torch.isfinite(t).all():
             raise ValueError("The image tensor holds NaN or inf values.")
-        lo, hi = float(t.min()), float(t.max())
-        if lo < -1e-3 or hi > 1.0 + 1e-3:
-            raise ValueError(
-                f"Float image tensors must be in [0, 1], got values in [{lo:g}, {hi:g}]; divide 8-bit "
-                "values by 255 (or pass a uint8 tensor)."
-            )
+        _check_float_range(float(t.min()), float(t.max()), "Float image tensors")
         return t.clamp(0, 1).contiguous()
     image = _check_array(np.asarray(image))
     if image.dtype == np.uint8:
@@ -118,11 +130,7 @@ def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
         arr = image.astype(np.float32)
         if not np.isfinite(arr).all():
             raise ValueError("The image holds NaN or inf values.")
-        if arr.max() > 1.0 + 1e-3 or arr.min() < -1e-3:
-            raise ValueError(
-                f"Float images must be in [0, 1], got values in [{arr.min():g}, {arr.max():g}]; divide "
-                "8-bit values by 255."
-            )
+        _check_float_range(float(arr.min()), float(arr.max()), "Float images")
     elif image.dtype == np.bool_:
         arr = image.astype(np.float32)
     elif np.issubdtype(image.dtype, np.integer):

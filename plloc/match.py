@@ -166,14 +166,14 @@ def run(
     bad = [
         p
         for p in pairs
-        if not (isinstance(p, (tuple, list)) and len(p) == 2 and all(isinstance(n, str) for n in p))
+        if isinstance(p, (str, bytes)) or not (len(p) == 2 and all(isinstance(n, str) for n in p))
     ]
     if bad:
         raise ValueError(
             f"pairs must be (name0, name1) tuples of image names or a pairs file's path; got {bad[0]!r}. "
             "Read a pairs file with plloc.pairs.read_pairs or pass its path."
         )
-    pairs = unique_pairs(pairs)
+    pairs = unique_pairs([(str(a), str(b)) for a, b in pairs])  # (numpy string rows too)
     refuse_output_is_input(output, features, action="matching")
     with FeatureFile(features) as ff:
         check_pairs(pairs, ff.names, features)

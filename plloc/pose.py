@@ -106,13 +106,14 @@ def check_camera(camera, image_size: tuple[int, int] | None = None, where: str =
         raise ValueError(f"{where}: camera parameters must be finite numbers.")
     params = np.asarray(cam["params"])
     focal = params[list(ref.focal_length_idxs())]
-    if (focal <= 0).any():
+    if len(focal) and (focal <= 0).any():
         raise ValueError(
             f"{where}: focal length(s) {focal.tolist()} must be > 0 (COLMAP's {cam['model']} parameters are "
             f"{ref.params_info})."
         )
-    cx, cy = params[list(ref.principal_point_idxs())]
-    if not (0 <= cx <= cam["width"] and 0 <= cy <= cam["height"]):
+    pp = params[list(ref.principal_point_idxs())]
+    cx, cy = pp if len(pp) == 2 else (0.0, 0.0)
+    if len(pp) == 2 and not (0 <= cx <= cam["width"] and 0 <= cy <= cam["height"]):
         raise ValueError(
             f"{where}: principal point ({cx:g}, {cy:g}) lies outside the {cam['width']} x {cam['height']} "
             f"image; give it in pixels of this image size (COLMAP's order: {ref.params_info})."

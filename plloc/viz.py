@@ -32,6 +32,8 @@ def _bgr(image: np.ndarray) -> np.ndarray:
 
 
 def _palette(n: int) -> np.ndarray:
+    if n == 0:  # (OpenCV refuses an empty image)
+        return np.zeros((0, 3), int)
     hsv = np.stack([np.arange(n) * 37 % 180, np.full(n, 220), np.full(n, 255)], 1).astype(np.uint8)
     return cv2.cvtColor(hsv[None], cv2.COLOR_HSV2BGR)[0].astype(int)
 

@@ -164,12 +164,12 @@ def test_localize_synthetic_7scenes(tmp_path):
     # queries through a smaller network input (--resize): same poses within a few cm
     proc = plloc_cli(
         "localize", "--map", out / "map", "--queries", root / "synth", "--intrinsics", intr,
-        "-o", tmp_path / "small.txt", "--max-keypoints", 1024, "--resize", 480,
+        "-o", tmp_path / "new" / "small.txt", "--max-keypoints", 1024, "--resize", 480,
     )  # fmt: skip
     assert "2/2 queries localized" in proc.stdout
     small = {
         ln.split()[0]: np.array(ln.split()[1:], float)
-        for ln in (tmp_path / "small.txt").read_text().splitlines()
+        for ln in (tmp_path / "new" / "small.txt").read_text().splitlines()
     }
     for n in names:
         assert np.abs(small[n][4:] - np.array(gt[n][4:], float)).max() < 0.05

@@ -19,7 +19,7 @@ from plloc.matching import (
     two_view_geometry,
 )
 from plloc.pairs import exhaustive_pairs, pose_pairs, read_pairs, write_pairs
-from plloc.types import Features
+from plloc.types import Features, Matches
 
 from .test_cli import plloc_cli
 
@@ -277,6 +277,18 @@ def test_match_stage_layout_resume_and_reverse(feature_file, tmp_path):
         match_stage.run(feature_file, "a.png c.png", tmp_path / "y.h5")
     with pytest.raises(ValueError, match="tuples of image names"):
         match_stage.run(feature_file, ["a.png c.png"], tmp_path / "y.h5")
+    match_stage.run(feature_file, np.array([["a.png", "c.png"]]), tmp_path / "z.h5")  # np.loadtxt's rows
+    assert list_pairs(h5py.File(tmp_path / "z.h5", "r")) == [("a.png", "c.png")]
+    # a pair without line matches draws (OpenCV refused the empty palette)
+    from plloc.io import read_features
+    from plloc.viz import draw_matches
+
+    fa, fb = read_features(feature_file, "a.png"), read_features(feature_file, "c.png")
+    m = read_matches(out, "a.png", "c.png")
+    none = Matches(m.point_matches, m.point_scores, np.zeros((0, 2), np.int32), np.zeros(0, np.float32),
+                   np.zeros(0, bool))  # fmt: skip
+    img = np.zeros((120, 160), np.uint8)
+    assert draw_matches(img, img, fa, fb, none).ndim == 3
 
 
 def test_match_and_show_cli(feature_file, tmp_path):

@@ -225,13 +225,20 @@ def test_extract_edge_cases(random_checkpoint):
     with pytest.raises(ValueError, match="Unsupported image shape"):
         model.extract(np.zeros((4, 32, 32, 3), np.uint8))
     # tensors: uint8 means 0-255 (it was clamped to [0, 1] as if float: a near-white image);
-    # float outside [0, 1] and integers beyond 8 bits are refused, not clamped
+    # floats on another scale (0-255, mean / std) and integers beyond 8 bits are refused
     grey = rng.integers(0, 255, (48, 40), dtype=np.uint8)
     want = model.extract(grey)
     got = model.extract(torch.from_numpy(grey))
     assert np.array_equal(got.keypoints, want.keypoints) and len(want) > 0
-    with pytest.raises(ValueError, match=r"must be in \[0, 1\], got values in \[0, 25"):
+    with pytest.raises(ValueError, match=r"must be in \[0, 1\], got values up to 25"):
         model.extract(torch.from_numpy(grey).float())
+    with pytest.raises(ValueError, match="normalised by a mean"):
+        model.extract((grey.astype(np.float32) / 255 - 0.45) / 0.22)
+    # bicubic overshoot (a few percent past [0, 1]) is clamped, as an 8-bit image would be
+    over = grey.astype(np.float32) / 255 * 1.08 - 0.04
+    assert len(model.extract(over)) > 0 and len(model.extract(torch.from_numpy(over))) > 0
+    # an integral float resize is the integer it spells
+    assert model.extract(grey, resize=40.0).image_size == (40, 48)
     with pytest.raises(ValueError, match="must hold 8-bit values"):
         model.extract(grey.astype(np.int32) * 256)
     # per-call overrides are validated like the config

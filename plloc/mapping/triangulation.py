@@ -84,6 +84,8 @@ class TriangulationConfig:
         check_types(self)
         check_range(self.num_neighbors, "num_neighbors", 1)
         check_range(self.max_angle, "max_angle", 0.0, 180.0)
+        if self.max_angle == 0:  # no pair would pass: an empty map
+            raise ValueError("max_angle must be > 0 (degrees between viewing directions), got 0.")
         check_range(self.max_error, "max_error", 0.0)
         check_range(self.max_reproj_error, "max_reproj_error", 0.1)
         check_range(self.min_angle, "min_angle", 0.0, 90.0)

@@ -311,8 +311,8 @@ def _device(name: str, check_available: bool = True) -> torch.device:
         dev = torch.device(name)
     except RuntimeError:
         dev = None
-    if dev is None or dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"unknown device {name!r}; use cpu, cuda or cuda:N (or auto).")
+    if dev is None or dev.type not in ("cpu", "cuda", "mps"):
+        raise ValueError(f"unknown device {name!r}; use cpu, cuda or cuda:N (or auto; mps untested).")
     if check_available and dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} was asked for but CUDA is not available; use cpu or auto.")
     return dev
