@@ -391,12 +391,10 @@ def _localize_resumable(args, model, lmap, queries, cams, retrieval, conf) -> di
     """``localize`` with a journal next to the output (``<output>.queries.jsonl``): a killed
     run resumes; an entry is reused only for the same map, model, options, code, query image
     content, camera and retrieved images (``QueryJournal``)."""
-    import logging
     from dataclasses import asdict
 
-    from .datasets.localize_7scenes import QueryJournal, pose_code_identity
+    from .datasets.localize_7scenes import QueryJournal, localize_journaled, pose_code_identity
     from .io import file_sha256
-    from .localization import localize_variants
 
     out = Path(args.output)
     context = {
@@ -407,28 +405,8 @@ def _localize_resumable(args, model, lmap, queries, cams, retrieval, conf) -> di
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     journal = QueryJournal(out.with_name(out.name + ".queries.jsonl"), context, overwrite=args.overwrite)
-    keys = {
-        n: journal.key(n, q, cams[n], retrieval.get(n) if retrieval else None) for n, q in queries.items()
-    }
-    variants = {"": conf.use_lines}
-    res, todo = {}, {}
-    for n, q in queries.items():
-        done = journal.get(keys[n], variants)
-        if done is None:
-            todo[n] = q
-        else:
-            res[n] = done[""]
-    if len(todo) < len(queries):
-        logging.getLogger(__name__).info(
-            "%d of %d queries resumed from %s (same map, model, options, code and images; --overwrite "
-            "localizes them again)", len(queries) - len(todo), len(queries), journal.path,
-        )  # fmt: skip
-    new = localize_variants(
-        model, lmap, todo, cams, variants, retrieval, conf, on_result=lambda n, r: journal.add(keys[n], r)
-    )
-    res.update(new[""])
-    journal.keep_only(keys.values())
-    return res
+    res, _ = localize_journaled(journal, model, lmap, queries, cams, {"": conf.use_lines}, retrieval, conf)
+    return res[""]
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:

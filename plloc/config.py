@@ -87,7 +87,7 @@ def check_choice(value, choices, name: str) -> None:
 def check_range(value, name: str, low=None, high=None, allow_none: bool = False) -> None:
     if value is None and allow_none:
         return
-    nan = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and value != value
+    nan = isinstance(value, numbers.Real) and value != value
     if value is None or nan or (low is not None and value < low) or (high is not None and value > high):
         bounds = " and ".join(
             s for s in (f">= {low}" if low is not None else "", f"<= {high}" if high is not None else "") if s

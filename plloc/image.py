@@ -86,6 +86,15 @@ def _check_float_range(lo: float, hi: float, what: str) -> None:
         )
 
 
+def _check_8bit(lo: int, hi: int, what: str) -> None:
+    """Integer images other than uint8 / uint16 are read as 8-bit values; refuse others."""
+    if lo < 0 or hi > 255:
+        raise ValueError(
+            f"{what} must hold 8-bit values (0-255), got {lo}-{hi}: pass uint8, uint16 (0-65535) or "
+            "float in [0, 1]."
+        )
+
+
 def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
     """Convert any accepted input to a float32 tensor 3 x H x W in [0, 1] (CPU)."""
     if isinstance(image, torch.Tensor):
@@ -97,12 +106,8 @@ def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
         elif t.dtype == torch.bool:
             t = t.float()
         elif not t.is_floating_point():  # the integer rule of arrays: 8-bit values
-            lo, hi = int(t.min()) if t.numel() else 0, int(t.max()) if t.numel() else 0
-            if lo < 0 or hi > 255:
-                raise ValueError(
-                    f"A {t.dtype} image tensor must hold 8-bit values (0-255), got {lo}-{hi}: pass uint8, "
-                    "uint16 (0-65535) or float in [0, 1]."
-                )
+            if t.numel():
+                _check_8bit(int(t.min()), int(t.max()), f"A {t.dtype} image tensor")
             t = t.float() / 255.0
         else:
             t = t.float()
@@ -134,12 +139,7 @@ def to_float_rgb(image: np.ndarray | torch.Tensor) -> torch.Tensor:
     elif image.dtype == np.bool_:
         arr = image.astype(np.float32)
     elif np.issubdtype(image.dtype, np.integer):
-        lo, hi = int(image.min()), int(image.max())
-        if lo < 0 or hi > 255:
-            raise ValueError(
-                f"An {image.dtype} image must hold 8-bit values (0-255), got {lo}-{hi}: pass uint8, "
-                "uint16 (0-65535) or float in [0, 1]."
-            )
+        _check_8bit(int(image.min()), int(image.max()), f"An {image.dtype} image")
         arr = image.astype(np.float32) / 255.0
     else:
         raise ValueError(f"Unsupported image dtype {image.dtype}.")

@@ -207,22 +207,23 @@ def output_lock(output: str | Path) -> Iterator[None]:
             os.close(fd)  # releases the lock
 
 
+def same_path(a: str | Path, b: str | Path) -> bool:
+    """Whether two paths name one file (another spelling or a link included)."""
+    a, b = Path(a), Path(b)
+    return os.path.samefile(a, b) if a.exists() and b.exists() else a.resolve() == b.resolve()
+
+
 def refuse_output_is_input(
     output: str | Path, *inputs: str | Path | None, action: str = "writing it"
 ) -> None:
-    """ValueError when ``output`` is one of ``inputs`` (another spelling or a link included):
-    writing it would replace that input."""
+    """ValueError when ``output`` is one of ``inputs`` (``same_path``): writing it would
+    replace that input."""
     output = Path(output)
     for src in inputs:
         if src is None:
             continue
         src = Path(src)
-        same = (
-            os.path.samefile(output, src)
-            if output.exists() and src.exists()
-            else output.resolve() == src.resolve()
-        )
-        if same:
+        if same_path(output, src):
             raise ValueError(
                 f"The output {output} is the input {src}: {action} would replace it. "
                 "Give another output path (-o)."

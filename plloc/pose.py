@@ -111,12 +111,12 @@ def check_camera(camera, image_size: tuple[int, int] | None = None, where: str =
             f"{where}: focal length(s) {focal.tolist()} must be > 0 (COLMAP's {cam['model']} parameters are "
             f"{ref.params_info})."
         )
-    pp = params[list(ref.principal_point_idxs())]
-    cx, cy = pp if len(pp) == 2 else (0.0, 0.0)
-    if len(pp) == 2 and not (0 <= cx <= cam["width"] and 0 <= cy <= cam["height"]):
+    pp = params[list(ref.principal_point_idxs())]  # (none for EQUIRECTANGULAR)
+    if len(pp) == 2 and not (0 <= pp[0] <= cam["width"] and 0 <= pp[1] <= cam["height"]):
         raise ValueError(
-            f"{where}: principal point ({cx:g}, {cy:g}) lies outside the {cam['width']} x {cam['height']} "
-            f"image; give it in pixels of this image size (COLMAP's order: {ref.params_info})."
+            f"{where}: principal point ({pp[0]:g}, {pp[1]:g}) lies outside the {cam['width']} x "
+            f"{cam['height']} image; give it in pixels of this image size (COLMAP's order: "
+            f"{ref.params_info})."
         )
     if image_size is not None and (cam["width"], cam["height"]) != tuple(int(v) for v in image_size):
         raise ValueError(

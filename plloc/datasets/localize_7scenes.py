@@ -111,6 +111,47 @@ class QueryJournal:
         os.replace(tmp, self.path)
 
 
+def localize_journaled(
+    journal: QueryJournal,
+    model: Extractor,
+    lmap: LocalizationMap,
+    queries: dict[str, Path],
+    cams: dict[str, dict],
+    variants: dict[str, bool],
+    retrieval: dict[str, list[str]] | None,
+    conf: LocalizationConfig,
+    timings: dict[str, float] | None = None,
+) -> tuple[dict[str, dict[str, PoseResult]], int]:
+    """``localize_variants`` through ``journal``: queries it holds under the current key are
+    reused, the others localized and journaled as they come; the journal then keeps only
+    this run's entries. Returns (label -> query -> result, number of queries localized)."""
+    keys = {
+        n: journal.key(n, q, cams[n], retrieval.get(n) if retrieval else None) for n, q in queries.items()
+    }
+    res = {label: {} for label in variants}
+    todo = {}
+    for n, q in queries.items():
+        done = journal.get(keys[n], variants)
+        if done is None:
+            todo[n] = q
+            continue
+        for label in variants:
+            res[label][n] = done[label]
+    if len(todo) < len(queries):
+        logger.warning(
+            "%d of %d queries resumed from %s (same map, model, options, code and images; "
+            "--overwrite localizes them again)", len(queries) - len(todo), len(queries), journal.path,
+        )  # fmt: skip
+    new = localize_variants(
+        model, lmap, todo, cams, variants, retrieval, conf, timings=timings,
+        on_result=lambda n, r: journal.add(keys[n], r),
+    )  # fmt: skip
+    for label in variants:
+        res[label].update(new[label])
+    journal.keep_only(keys.values())
+    return res, len(todo)
+
+
 def build_map(
     root: str | Path,
     scene: str,
@@ -230,31 +271,10 @@ def run(
         },  # fmt: skip
         overwrite=overwrite,
     )
-    keys = {n: journal.key(n, queries[n], cams[n], retrieval.get(n) if retrieval else None) for n in queries}
-    res = {label: {} for label in variants}
-    todo = {}
-    for n, q in queries.items():
-        done = journal.get(keys[n], variants)
-        if done is None:
-            todo[n] = q
-            continue
-        for label in variants:
-            res[label][n] = done[label]
-    if len(todo) < len(queries):
-        logger.warning(
-            "%d of %d queries resumed from %s (same map, model, options, code and images; "
-            "--overwrite localizes them again)", len(queries) - len(todo), len(queries), journal.path,
-        )  # fmt: skip
     clock: dict[str, float] = {}
-    new = localize_variants(
-        model, lmap, todo, cams, variants, retrieval, conf, timings=clock,
-        on_result=lambda n, r: journal.add(keys[n], r),
-    )  # fmt: skip
-    for label in variants:
-        res[label].update(new[label])
-    journal.keep_only(keys.values())
+    res, localized = localize_journaled(journal, model, lmap, queries, cams, variants, retrieval, conf, clock)
     for key, label in (("extract", "query features"), ("match", "query matching"), ("pose", "query poses")):
-        record_stage(label, clock[key], len(todo))
+        record_stage(label, clock[key], localized)
     table = {}
     for label in variants:
         write_results(output / f"poses_{label.replace('+', '_')}.txt", res[label])

@@ -118,6 +118,19 @@ def state_dict_digest(net: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
+def unreadable_checkpoint_reason(path: Path, error: Exception) -> str:
+    """Why ``torch.load(path, weights_only=True)`` raised ``error``, in words for a user (never
+    torch's advice to load with weights_only=False)."""
+    text = str(error).strip()
+    if "Unsupported global" in text:
+        return "it holds Python objects, not only tensors (plloc loads weights safely and refuses it)"
+    if path.stat().st_size == 0:
+        return "the file is empty"
+    if "weights_only" in text or isinstance(error, (KeyError, EOFError)):
+        return "not a torch checkpoint file"
+    return text.splitlines()[-1] if text else ""
+
+
 def load_network(weights: str | Path | None, with_sha256: bool = False):
     """Load a network. Returns (network, checkpoint kind, stored config), plus the sha256
     of the weights file with ``with_sha256``."""
@@ -127,15 +140,9 @@ def load_network(weights: str | Path | None, with_sha256: bool = False):
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for bad files
-        first = str(e).strip().splitlines()[-1] if str(e).strip() else ""
-        if "Unsupported global" in str(e):
-            first = "it holds Python objects, not only tensors (plloc loads weights safely and refuses it)"
-        elif path.stat().st_size == 0:
-            first = "the file is empty"
-        elif "weights_only" in str(e) or isinstance(e, (KeyError, EOFError)):
-            first = "not a torch checkpoint file"  # (torch's own text suggests weights_only=False)
+        why = unreadable_checkpoint_reason(path, e)[:160]
         raise ValueError(
-            f"Cannot read checkpoint {path}: {type(e).__name__}: {first[:160]}. "
+            f"Cannot read checkpoint {path}: {type(e).__name__}: {why}. "
             "Pass a plloc checkpoint, the official upal.tar or an ALIKED .pth."
         ) from None
     sd, kind = _to_state_dict(ckpt)

@@ -59,7 +59,7 @@ from tqdm import tqdm
 
 from ..config import check_choice, check_range, check_types, config_from_dict
 from ..evaluation import point_errors
-from ..io import digest
+from ..io import digest, same_path
 from ..matching import match_points
 from ..models.upal import (
     DF_RADIUS,
@@ -70,7 +70,7 @@ from ..models.upal import (
     soft_argmax_at,
     window_patches,
 )
-from ..models.weights import load_network, sha256
+from ..models.weights import load_network, sha256, unreadable_checkpoint_reason
 from .homography import HomographyParams
 
 CHECKPOINT_VERSION = 1
@@ -1170,7 +1170,7 @@ def export_weights(checkpoint: str | Path, output: str | Path, note: dict | None
     checkpoint, output = Path(checkpoint), Path(output)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"Checkpoint not found: {checkpoint}.")
-    if (output.exists() and os.path.samefile(checkpoint, output)) or output.resolve() == checkpoint.resolve():
+    if same_path(output, checkpoint):
         raise ValueError(
             f"Output {output} is the checkpoint {checkpoint} itself: exporting over it would drop its "
             "training state (no resume); give another output name, e.g. -o plloc_upal.pt."
@@ -1179,13 +1179,7 @@ def export_weights(checkpoint: str | Path, output: str | Path, note: dict | None
     try:
         ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for bad files (as load_network)
-        if checkpoint.stat().st_size == 0:
-            why = "the file is empty"
-        elif "Unsupported global" in str(e):
-            why = "it holds Python objects, not only tensors, and plloc loads checkpoints safely"
-        else:  # (torch's text for a foreign file suggests weights_only=False: not shown)
-            detail = "" if "weights_only" in str(e) or not str(e).strip() else f": {str(e).strip()[:80]}"
-            why = f"not a torch checkpoint file, {type(e).__name__}{detail}"
+        why = f"{type(e).__name__}: {unreadable_checkpoint_reason(checkpoint, e)[:80]}"
         raise ValueError(f"{checkpoint} is not a plloc training checkpoint ({why}); {fix}.") from None
     model = ckpt.get("model") if isinstance(ckpt, dict) else None
     if not isinstance(model, dict) or not all(isinstance(v, torch.Tensor) for v in model.values()):
