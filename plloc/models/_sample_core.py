@@ -194,3 +194,83 @@ def upsample_cat_normalize(full, lows, out, norm) -> None:
     c = max(out.shape[2], 1)
     bits = np.empty((config.NUMBA_NUM_THREADS, c), np.uint32)
     _upsample_cat_normalize(full, lows[0], lows[1], lows[2], out, norm, bits, bits.view(np.float32))
+
+
+# ---- the fast model's lazy path: Fn is never built at full resolution ----------------------
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _upsample_add(base, low1, low2, low3, out):
+    """out[i, j] = base[i, j] + the three lower-resolution maps upsampled bilinearly
+    (align_corners=True) at (i, j); all float32, channels last, the same channel count."""
+    h, w, c = base.shape
+    for i in prange(h):
+        acc = np.empty(c, np.float32)
+        for j in range(w):
+            for k in range(c):
+                out[i, j, k] = base[i, j, k]
+            for low in (low1, low2, low3):
+                _upsample_into(acc, 0, low, i, j, h, w)
+                for k in range(c):
+                    out[i, j, k] += acc[k]
+
+
+def upsample_add(base: np.ndarray, lows: list, out: np.ndarray) -> None:
+    """See ``_upsample_add``: ``base`` and ``out`` H x W x C, ``lows`` three h_k x w_k x C."""
+    _upsample_add(base, lows[0], lows[1], lows[2], out)
+
+
+@njit(cache=True, inline="always")
+def _fn_pixel_acc(out, p, wgt, full, low1, low2, low3, i, j, acc):
+    """out[p] += wgt * Fn at padded pixel (i, j): the full-resolution part's channels and the
+    three upsampled parts, L2-normalised over all channels (floored at 1e-12), in float32."""
+    hp, wp, c0 = full.shape
+    for k in range(c0):
+        acc[k] = full[i, j, k]
+    inv = np.float32(1.0) / _lows_and_norm(acc, c0, low1, low2, low3, i, j, hp, wp)
+    for k in range(acc.shape[0]):
+        out[p, k] += wgt * (acc[k] * inv)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _lazy_bilinear(full, low1, low2, low3, top, left, h, w, pts, out):
+    ctot = out.shape[1]
+    for p in prange(pts.shape[0]):
+        acc = np.empty(ctot, np.float32)
+        for k in range(ctot):
+            out[p, k] = 0.0
+        r00, r01, r10, r11, w00, w01, w10, w11 = _corners(pts[p, 0], pts[p, 1], h, w)
+        for r, wgt in ((r00, w00), (r01, w01), (r10, w10), (r11, w11)):
+            if r >= 0:
+                _fn_pixel_acc(out, p, wgt, full, low1, low2, low3, r // w + top, r % w + left, acc)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def _lazy_rows(full, low1, low2, low3, top, left, w, rows, out):
+    ctot = out.shape[1]
+    for p in prange(rows.shape[0]):
+        acc = np.empty(ctot, np.float32)
+        for k in range(ctot):
+            out[p, k] = 0.0
+        r = rows[p]
+        _fn_pixel_acc(out, p, np.float32(1.0), full, low1, low2, low3, r // w + top, r % w + left, acc)
+
+
+def lazy_fn_bilinear(full, lows, top: int, left: int, h: int, w: int, pts: np.ndarray) -> np.ndarray:
+    """Bilinear samples of Fn (the normalised 128-channel map) at N x 2 (x, y) integer-centre
+    points of the h x w crop that starts at (top, left) of the padded map, zero outside the
+    crop: the values ``bilinear_rows`` gives on the materialised Fn, computed per sample from
+    the four parts (``full`` Hp x Wp x C0, ``lows`` three h_k x w_k x C_k; float32)."""
+    ctot = full.shape[2] + sum(v.shape[2] for v in lows)
+    out = np.empty((len(pts), ctot), np.float32)
+    pts = np.ascontiguousarray(pts, np.float32)
+    _lazy_bilinear(full, lows[0], lows[1], lows[2], top, left, h, w, pts, out)
+    return out
+
+
+def lazy_fn_rows(full, lows, top: int, left: int, w: int, rows: np.ndarray) -> np.ndarray:
+    """Fn at flat pixel indices ``rows`` (row * w + col) of the crop (see ``lazy_fn_bilinear``)."""
+    ctot = full.shape[2] + sum(v.shape[2] for v in lows)
+    out = np.empty((len(rows), ctot), np.float32)
+    _lazy_rows(full, lows[0], lows[1], lows[2], top, left, w, np.ascontiguousarray(rows, np.int64), out)
+    return out

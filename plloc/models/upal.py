@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .deform import DeformConv3x3
+from .fast import FastDistanceFieldBranch, LazyFeatures, lazy_dense
 
 DF_RADIUS = 5.0  # r: the distance field is predicted in (0, r] pixels
 # SDDH's GEMMs in bf16 when the feature map is bf16 (CPU inference)
@@ -171,24 +172,15 @@ class Encoder(nn.Module):
         return out, norm
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        x1 = self.block1(image)
-        x2 = self.block2(F.avg_pool2d(x1, 2))
-        x3 = self.block3(F.avg_pool2d(x2, 4))
-        x4 = self.block4(F.avg_pool2d(x3, 4))
-        size = x1.shape[-2:]
+        return concat_parts(self.parts(image))
 
-        def up(x: torch.Tensor) -> torch.Tensor:
-            return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
 
-        return torch.cat(
-            [
-                _selu(self.conv1(x1)),
-                up(_selu(self.conv2(x2))),
-                up(_selu(self.conv3(x3))),
-                up(_selu(self.conv4(x4))),
-            ],
-            dim=1,
-        )
+def concat_parts(parts: list[torch.Tensor]) -> torch.Tensor:
+    """F: the four parts upsampled to the first one's size (bilinear, align_corners=True)
+    and concatenated (B x 128 x H x W, not normalised)."""
+    size = parts[0].shape[-2:]
+    ups = [F.interpolate(x, size=size, mode="bilinear", align_corners=True) for x in parts[1:]]
+    return torch.cat([parts[0], *ups], dim=1)
 
 
 class KeypointBranch(nn.Module):
@@ -294,6 +286,7 @@ class SDDH(nn.Module):
         n = points.shape[0]
         if n == 0:
             return torch.zeros((0, c), device=feats.device)
+        lazy = not isinstance(feats, torch.Tensor)  # a fast model's LazyFeatures
         max_offset = max(h, w) / 4.0
         p = points.to(torch.float32)
         ix = torch.arange(3, device=feats.device)
@@ -303,13 +296,14 @@ class SDDH(nn.Module):
         rows = (cy[:, None] + ix[None]).clamp(max=h - 1)  # N x 3
         cols = (cx[:, None] + ix[None]).clamp(max=w - 1)
         # gather the 3x3 patches on the H*W x C view (contiguous rows for channels_last)
-        hwc = _hwc(feats)
+        hwc = None if lazy else _hwc(feats)
         flat = (rows[:, :, None] * w + cols[:, None, :]).reshape(-1)
-        patch = hwc[flat].float().view(n, 3, 3, c).permute(0, 3, 1, 2)  # N x C x 3 x 3
+        patch = feats.rows(flat) if lazy else hwc[flat].float()
+        patch = patch.view(n, 3, 3, c).permute(0, 3, 1, 2)  # N x C x 3 x 3
         offset = self.offset_conv(patch).clamp(-max_offset, max_offset)  # N x 2M x 1 x 1
         offset = offset.view(n, 2, self.num_samples).permute(0, 2, 1).float()  # N x M x (dx, dy)
         pos = (p[:, None, :] + offset).reshape(n * self.num_samples, 2)
-        sampled = _bilinear_gather(hwc, h, w, pos)  # (N*M) x C
+        sampled = feats.bilinear(pos) if lazy else _bilinear_gather(hwc, h, w, pos)  # (N*M) x C
         # sf_conv (1x1) and the aggregation einsum "ncm,mcd->nd" as two GEMMs; in bf16
         # when the map is bf16 (5x faster on AMX CPUs; descriptors within ~1e-3 cosine)
         wt = self.sf_conv.weight.view(c, c).T
@@ -414,32 +408,51 @@ class DenseOutput:
 
     heatmap: B x 1 x H x W keypoint scores in [0, 1] (float32).
     features: B x 128 x H x W L2-normalised feature map (Fn), in the compute dtype
-        (bf16 under autocast) and memory layout of the forward pass.
+        (bf16 under autocast) and memory layout of the forward pass; for a fast model on
+        the CPU inference path, a ``fast.LazyFeatures`` (B = 1) that SDDH samples the same
+        values from without building the map.
     distance_field: B x 1 x H x W distance to the nearest line in pixels, (0, 5],
         or None for point-only checkpoints (ALIKED).
     """
 
     heatmap: torch.Tensor
-    features: torch.Tensor
+    features: torch.Tensor | LazyFeatures
     distance_field: torch.Tensor | None
 
 
 class UPAL(nn.Module):
     """UPAL point-line network (788,397 parameters with the DF head, M = 16).
 
-    ``num_samples=32`` and ``with_distance_field=False`` give ALIKED-n32's point branch.
+    ``num_samples=32`` and ``with_distance_field=False`` give ALIKED-n32's point branch;
+    ``fast_distance_field=True`` (with ``with_distance_field=False``) the fast model: the same
+    point branch with ``fast.FastDistanceFieldBranch`` as its distance-field head.
     """
 
-    def __init__(self, num_samples: int = 16, with_distance_field: bool = True, dim: int = 128):
+    def __init__(
+        self,
+        num_samples: int = 16,
+        with_distance_field: bool = True,
+        dim: int = 128,
+        fast_distance_field: bool = False,
+    ):
         super().__init__()
+        if with_distance_field and fast_distance_field:
+            raise ValueError("A UPAL network has one distance-field head: the paper's or the fast one.")
         self.encoder_backbone = Encoder(dim)
         self.keypoint_and_junction_branch = KeypointBranch(dim)
         self.descriptor_branch = SDDH(dim, num_samples)
         self.distance_field_branch = DistanceFieldBranch(dim) if with_distance_field else None
+        self.fast_distance_field_branch = (
+            FastDistanceFieldBranch(dim // 4) if fast_distance_field else None
+        )
 
     @property
     def has_distance_field(self) -> bool:
-        return self.distance_field_branch is not None
+        return self.distance_field_branch is not None or self.fast_distance_field_branch is not None
+
+    @property
+    def is_fast(self) -> bool:
+        return self.fast_distance_field_branch is not None
 
     def fused(self) -> UPAL:
         """A copy for inference with every BatchNorm that follows a convolution folded into
@@ -452,6 +465,8 @@ class UPAL(nn.Module):
             block.fold()
         if net.distance_field_branch is not None:
             net.distance_field_branch.fold()
+        if net.fast_distance_field_branch is not None:
+            net._fast = net.fast_distance_field_branch.folded()
         for p in net.parameters():
             p.requires_grad_(False)
         return net
@@ -477,6 +492,8 @@ class UPAL(nn.Module):
             and image.device.type == "cpu"
             and (bf16 or (image.dtype == torch.float32 and not torch.is_autocast_enabled("cpu")))
         )
+        if self.is_fast:
+            return self._forward_dense_fast(image, crop, top, left, bf16, fused)
         if fused:  # CPU inference (fp32 or bf16): Fn and its norm in one pass; heat from Fn x norm
             fn_full, norm = self.encoder_backbone.normalized(image, bf16)
             heat = self.keypoint_and_junction_branch(fn_full, scale=norm)
@@ -498,6 +515,20 @@ class UPAL(nn.Module):
             df = DF_RADIUS * torch.exp(-y)
         return DenseOutput(heatmap=heat, features=fn, distance_field=df)
 
+
+    def _forward_dense_fast(self, image, crop, top: int, left: int, bf16: bool, fused: bool) -> DenseOutput:
+        """The fast model: lazily sampled Fn on the CPU inference path (after ``fused()``),
+        else the same values through the materialised map (training, GPU, batches)."""
+        if fused and image.shape[0] == 1 and getattr(self, "_fast", None) is not None:
+            heat, feats, y = lazy_dense(self, image, crop, top, left, bf16)
+            df = DF_RADIUS * torch.exp(-y)
+            return DenseOutput(heatmap=heat[crop].float(), features=feats, distance_field=df)
+        parts = self.encoder_backbone.parts(image)
+        full = concat_parts(parts)
+        heat = self.keypoint_and_junction_branch(full)[crop].float()
+        fn = F.normalize(full[crop], p=2, dim=1)
+        y = self.fast_distance_field_branch(parts, crop).float()
+        return DenseOutput(heatmap=heat, features=fn, distance_field=DF_RADIUS * torch.exp(-y))
 
 def emulate_bf16_defects(net: nn.Module, on: bool = True) -> None:
     """Reproduce, on purpose, the two bf16 defects that stages 1-3 of the shipped weights were

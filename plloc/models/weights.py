@@ -21,6 +21,20 @@ from .upal import UPAL
 
 EMBEDDED_DIR = Path(__file__).resolve().parent.parent / "weights"
 EMBEDDED_NAME = "plloc_upal.pt"
+# names that ``--weights`` / ``load_model`` take for the embedded models (a file of that name
+# is given with a path, e.g. ./fast): "upal" the paper's architecture, "fast" the same point
+# branch with the cheap distance-field head (plloc.models.fast), "default" the one used when
+# no weights are given
+EMBEDDED_MODELS = {"upal": "plloc_upal.pt", "fast": "plloc_fast.pt"}
+DEFAULT_MODEL = "upal"
+
+
+def embedded_name(weights) -> str | None:
+    """The embedded model that ``weights`` names (None, "default", "upal", "fast"), or None
+    when it is a file path."""
+    if weights is None or str(weights) == "default":
+        return DEFAULT_MODEL
+    return str(weights) if str(weights) in EMBEDDED_MODELS else None
 
 
 def _to_state_dict(ckpt) -> tuple[dict, str]:
@@ -57,7 +71,10 @@ def build_from_state_dict(sd: dict, source: str = "checkpoint") -> UPAL:
             f"First keys: {sorted(sd)[:8]}"
         )
     with_df = any(k.startswith("distance_field_branch.") for k in sd)
-    net = UPAL(num_samples=int(agg.shape[0]), with_distance_field=with_df)
+    fast = any(k.startswith("fast_distance_field_branch.") for k in sd)
+    net = UPAL(
+        num_samples=int(agg.shape[0]), with_distance_field=with_df and not fast, fast_distance_field=fast
+    )
     expected = net.state_dict()
     missing = sorted(set(expected) - set(sd))
     unexpected = sorted(set(sd) - set(expected))
@@ -89,9 +106,11 @@ def sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def embedded_weights() -> Path:
-    """Path of the embedded default weights, verified against their checksum."""
-    path = EMBEDDED_DIR / EMBEDDED_NAME
+def embedded_weights(name: str = DEFAULT_MODEL) -> Path:
+    """Path of an embedded model's weights (``EMBEDDED_MODELS``), verified against their checksum."""
+    if name not in EMBEDDED_MODELS:
+        raise ValueError(f"Unknown embedded model {name!r}; choose one of {sorted(EMBEDDED_MODELS)}.")
+    path = EMBEDDED_DIR / EMBEDDED_MODELS[name]
     sums = EMBEDDED_DIR / "SHA256SUMS"
     if not path.is_file():
         raise FileNotFoundError(
@@ -101,7 +120,7 @@ def embedded_weights() -> Path:
         )
     if sums.is_file():
         expected = {ln.split()[1]: ln.split()[0] for ln in sums.read_text().splitlines() if ln.strip()}
-        if expected.get(EMBEDDED_NAME) not in (None, sha256(path)):
+        if expected.get(path.name) not in (None, sha256(path)):
             raise ValueError(
                 f"Checksum mismatch for the embedded weights {path}: the file is corrupt. Reinstall plloc."
             )
@@ -132,9 +151,11 @@ def unreadable_checkpoint_reason(path: Path, error: Exception) -> str:
 
 
 def load_network(weights: str | Path | None, with_sha256: bool = False):
-    """Load a network. Returns (network, checkpoint kind, stored config), plus the sha256
-    of the weights file with ``with_sha256``."""
-    path = embedded_weights() if weights is None else Path(weights)
+    """Load a network (``weights``: a checkpoint path, or an embedded model's name: None /
+    "default", "upal", "fast"). Returns (network, checkpoint kind, stored config), plus the
+    sha256 of the weights file with ``with_sha256``."""
+    name = embedded_name(weights)
+    path = embedded_weights(name) if name is not None else Path(weights)
     if not path.is_file():
         raise FileNotFoundError(f"Weights file not found: {path}.")
     try:
