@@ -29,6 +29,22 @@ def cache_dir() -> Path:
     return Path(base) / "plloc"
 
 
+# The data of this repository's benchmarks, training configs and tests (evaluation scenes,
+# training images, ALIKED teachers): a folder ``shared/data`` next to the checkout, unless
+# $PLLOC_DATA (or a script's --data-root) says otherwise. The one place that names it.
+_DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+
+
+def data_root(override: str | Path | None = None) -> Path:
+    """The data folder: ``override`` (a ``--data-root`` flag), else ``$PLLOC_DATA``, else
+    ``../shared/data`` beside the repository. Training configs write it as ``${PLLOC_DATA}``."""
+    if override:
+        return Path(override)
+    if os.environ.get("PLLOC_DATA"):
+        return Path(os.environ["PLLOC_DATA"])
+    return _DEFAULT_DATA
+
+
 def configure_numba_cache() -> Path:
     """Point numba's on-disk cache at ``cache_dir()/numba`` unless the user chose one
     (``NUMBA_CACHE_DIR``). Called when plloc is imported, before numba compiles anything."""

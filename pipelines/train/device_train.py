@@ -2,11 +2,11 @@
 within its time_budget_min into $PLLOC_DEVICE_OUT (a file, not stdin: the loader processes are
 spawned and re-import it).
 
-    PLLOC_DEVICE_OUT=DIR [PLLOC_DEVICE_STAGE=.device_stage] \\
+    PLLOC_DEVICE_OUT=DIR [PLLOC_DATA=.device_stage/data] \\
         [PLLOC_DEVICE_OVERRIDES='{"device": "cpu", ...}'] python pipelines/train/device_train.py
 
-PLLOC_DEVICE_STAGE: a copy of ../shared made by ``device_train.sh stage``; the config's paths into
-../shared are read from it instead (../shared does not travel to a lent machine).
+PLLOC_DATA: the data folder the config's ``${PLLOC_DATA}`` paths are read from (on a lent machine
+the copy made by ``device_train.sh stage``: the data folder does not travel there).
 PLLOC_DEVICE_DEADLINE_S (default 540): the whole script ends by then (the device tool's calls
 last at most 600 s), the budgeted run stopping early if the pseudo-GT cache and the smoke run
 took longer than planned; the weights of the step it stopped at are kept either way.
@@ -22,26 +22,12 @@ import time
 from pathlib import Path
 
 CONFIG = Path(__file__).with_name("gpu.json")
-SHARED = (CONFIG.parent / ".." / ".." / ".." / "shared").resolve()  # what the config's ../shared means
-
-
-def staged(conf, stage: Path | None):
-    """The config with its paths into ../shared moved into the staged copy."""
-    if stage is None:
-        return conf
-
-    def move(p: str) -> str:
-        return str(stage / "shared" / Path(p).relative_to(SHARED)) if Path(p).is_relative_to(SHARED) else p
-
-    conf.images = [move(p) for p in conf.images]
-    conf.desc_teacher = move(conf.desc_teacher)
-    conf.heat_teachers = [move(p) for p in conf.heat_teachers]
-    return conf
 
 
 def main() -> int:
     t0 = time.time()
-    from plloc.train.trainer import TrainConfig, Trainer
+    from plloc.train.config import TrainConfig
+    from plloc.train.trainer import Trainer
 
     out = os.environ.get("PLLOC_DEVICE_OUT")
     if not out:
@@ -51,20 +37,16 @@ def main() -> int:
         deadline = float(os.environ.get("PLLOC_DEVICE_DEADLINE_S") or 540)
     except ValueError as e:
         sys.exit(f"PLLOC_DEVICE_OVERRIDES must be JSON and PLLOC_DEVICE_DEADLINE_S a number: {e}.")
-    stage = os.environ.get("PLLOC_DEVICE_STAGE")
-    stage = Path(stage).resolve() if stage else None
-    if stage is not None and not (stage / "shared").is_dir():
-        sys.exit(f"PLLOC_DEVICE_STAGE={stage} holds no shared/: run 'device_train.sh stage' and carry it.")
     # (absolute paths: the relative ones of a config are read from its folder)
     out, smoke_out = Path(out).resolve(), Path("runs/upal_gpu_smoke").resolve()
     shutil.rmtree(smoke_out, ignore_errors=True)  # a smoke test each call, never a resumed one
     smoke = {**extra, "steps": 3, "time_budget_min": 0, "eval_every": 3, "keep_every": 0}
     smoke["out"] = str(smoke_out)
     smoke["loader_workers"] = min(2, extra.get("loader_workers", 2))
-    Trainer(staged(TrainConfig.from_file(CONFIG, **smoke), stage)).train()
+    Trainer(TrainConfig.from_file(CONFIG, **smoke)).train()
     print(f"smoke run (pseudo-GT cache included): {time.time() - t0:.0f} s", flush=True)
     # keep_every beyond the steps: only the last step's weights (and average) are kept
-    conf = staged(TrainConfig.from_file(CONFIG, **{**extra, "out": str(out), "keep_every": 10**9}), stage)
+    conf = TrainConfig.from_file(CONFIG, **{**extra, "out": str(out), "keep_every": 10**9})
     trainer = Trainer(conf)
     left = (deadline - (time.time() - t0)) / 60 - 0.5  # the last held-out check and the saves
     if conf.time_budget_min > left:  # the cache and the smoke run took longer: a shorter schedule,

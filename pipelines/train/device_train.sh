@@ -3,14 +3,15 @@
 #
 #   here:    bash pipelines/train/device_train.sh stage
 #            copies the training images (castle-P30 left out) and the two ALIKED teachers from
-#            ../shared into .device_stage/ (git-ignored; ../shared does not travel to the device)
+#            the data folder (plloc.runtime.data_root: --data-root / $PLLOC_DATA) into
+#            .device_stage/data (git-ignored; the data folder does not travel to the device)
 #   device:  run(command="bash pipelines/train/device_train.sh run", carry=[".device_stage"], timeout_s=600)
-#            reads ../shared's files from the staged copy, builds the pseudo-GT cache on all cores, trains
+#            reads the data from the staged copy (PLLOC_DATA=.device_stage/data), builds the pseudo-GT cache on all cores, trains
 #            3 steps as a smoke test, then gpu.json within its time_budget_min, straight into
 #            $OUT/upal_gpu (last.pt, log.csv, eval.csv, the last step's weights and their average)
 #            with train.log and device.txt beside it
 #   here:    mkdir -p runs/upal_gpu && cp <files_at>/upal_gpu/* runs/upal_gpu/
-#            python pipelines/evaluate_validation.py --weights runs/upal_gpu/step_*.pt ...
+#            python -m pipelines.evaluate_validation --weights runs/upal_gpu/step_*.pt ...
 #
 # A second call resumes: carry runs/upal_gpu too and set RESUME=runs/upal_gpu in the command.
 # A dry run here, on the CPU (about 4 min): PLLOC_DEVICE_OVERRIDES='{"device": "cpu", "batch_size": 2,
@@ -20,10 +21,10 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 case "${1:-}" in
 stage)
-  src=../shared/data
-  dst=.device_stage/shared/data
+  src=$(python -c "import plloc.runtime as r; print(r.data_root())")
+  dst=.device_stage/data
   for f in "$src/train/bsds500" "$src/teachers/aliked-n16.pth" "$src/teachers/aliked-n32.pth"; do
-    [ -e "$f" ] || { echo "$f not found: run this from a checkout with ../shared beside it." >&2; exit 1; }
+    [ -e "$f" ] || { echo "$f not found: set PLLOC_DATA to the data folder." >&2; exit 1; }
   done
   rm -rf .device_stage
   mkdir -p "$dst/train" "$dst/teachers"
@@ -34,12 +35,13 @@ stage)
 run)
   out=${OUT:-runs/device_out}
   mkdir -p "$out"
-  if [ -e ../shared/data/train/bsds500 ]; then
-    stage=  # a checkout with ../shared beside it (a dry run here)
-  elif [ -d .device_stage/shared ]; then
-    stage=.device_stage
+  data=$(python -c "import plloc.runtime as r; print(r.data_root())")
+  if [ -e "$data/train/bsds500" ]; then
+    :  # the data folder is here (a dry run on this machine)
+  elif [ -d .device_stage/data ]; then
+    export PLLOC_DATA="$PWD/.device_stage/data"
   else
-    echo "no ../shared and no .device_stage: run 'stage' here and carry .device_stage." >&2
+    echo "no data folder and no .device_stage: run 'stage' here and carry .device_stage." >&2
     exit 1
   fi
   { nvidia-smi || true; nproc; df -h /dev/shm || true
@@ -49,7 +51,7 @@ run)
     for f in last.pt log.csv eval.csv; do [ ! -e "$RESUME/$f" ] || cp "$RESUME/$f" "$out/upal_gpu/"; done
   fi
   export TQDM_MININTERVAL=5 PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" \
-    PLLOC_DEVICE_OUT="$out/upal_gpu" PLLOC_DEVICE_STAGE="$stage"
+    PLLOC_DEVICE_OUT="$out/upal_gpu"
   python pipelines/train/device_train.py 2>&1 | tee "$out/train.log"
   ;;
 *)

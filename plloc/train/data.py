@@ -77,22 +77,12 @@ def warp_sample(
 class TrainSet:
     """All training images and their DF in memory (a few hundred small images)."""
 
-    def __init__(
-        self,
-        images: dict[str, np.ndarray],
-        fields: dict[str, np.ndarray],
-        weights: dict[str, float] | None = None,
-    ):
-        """``weights``: relative sampling weight of each image (None: uniform draws)."""
+    def __init__(self, images: dict[str, np.ndarray], fields: dict[str, np.ndarray]):
         missing = sorted(set(images) - set(fields))
         if missing:
             raise KeyError(f"No pseudo-GT distance field for {missing[:3]}; rebuild the DF cache.")
         self.names = sorted(images)
         self.images, self.fields = images, fields
-        self.p = None
-        if weights is not None:
-            w = np.array([weights[n] for n in self.names], np.float64)
-            self.p = w / w.sum()
 
     def batch(
         self,
@@ -106,9 +96,7 @@ class TrainSet:
         same image and ``H`` (B/2 x 3 x 3) maps crop 2k's pixels to crop 2k+1's."""
         imgs, dfs, valids, hs = [], [], [], []
         n = batch_size // 2 if pairs else batch_size
-        # (uniform: rng.integers, the draws of every run before ``image_weighting``)
-        k = len(self.names)
-        picks = rng.integers(0, k, n) if self.p is None else rng.choice(k, n, p=self.p)
+        picks = rng.integers(0, len(self.names), n)
         for i in np.repeat(picks, 2) if pairs else picks:
             name = self.names[i]
             x, df, valid, H = warp_sample(
@@ -189,17 +177,3 @@ def step_batches(dataset: StepBatches, start: int, workers: int, ahead: int = 2)
             for f in queue:
                 f.cancel()
 
-
-def long_line_weights(images: dict[str, np.ndarray], lo: float = 0.25, hi: float = 4.0) -> dict[str, float]:
-    """Sampling weights that favour man-made structure: per image, the total length of the
-    classical LSD's segments longer than 40 px over the image diagonal, divided by its median
-    over the images and clipped to [lo, hi] (buildings and boats high, grass and water low)."""
-    from ..lines import detect_lines
-
-    score = {}
-    for name, img in images.items():
-        lines, _ = detect_lines(img, min_length=15)
-        length = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=1) if len(lines) else np.zeros(0)
-        score[name] = float(length[length > 40].sum() / np.hypot(*img.shape[:2]))
-    med = float(np.median(list(score.values()))) or 1.0
-    return {n: float(np.clip(v / med, lo, hi)) for n, v in score.items()}
