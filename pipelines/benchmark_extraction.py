@@ -1,6 +1,6 @@
 """Extraction benchmark: plloc against OpenCV SIFT + LSD (and the official UPAL release), one run.
 
-    python pipelines/benchmark_extraction.py [--repeats 7] [--weights W] [--upal-python PATH]
+    python -m pipelines.benchmark_extraction [--repeats 7] [--weights W] [--upal-python PATH]
         [--load] [--sizes 800x800 1536x1024 640x427]
 
 On fountain-P11 image 0 resized to each size (INTER_AREA): plloc's full extraction
@@ -29,23 +29,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-IMAGE = SHARED / "multiview" / "fountain-P11" / "images" / "0000.jpg"
+from pipelines.common import REPO, data_path, parse, timeit
 
 
-def timeit(fn, repeats: int) -> float:
-    fn()  # warm-up (numba compilation, oneDNN kernels)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) * 1e3
+def image_path() -> Path:
+    return data_path("multiview", "fountain-P11", "images", "0000.jpg")
 
 
 def load_image(size: tuple[int, int]) -> np.ndarray:
-    if IMAGE.is_file():
-        img = cv2.cvtColor(cv2.imread(str(IMAGE)), cv2.COLOR_BGR2RGB)
+    if image_path().is_file():
+        img = cv2.cvtColor(cv2.imread(str(image_path())), cv2.COLOR_BGR2RGB)
     else:
         from plloc.sample import sample_image
 
@@ -84,25 +77,24 @@ def plloc_rows(model, sizes, repeats: int) -> dict:
 
 def peak_memory(size: str, weights) -> float:
     """Max RSS (MB) of a fresh process that extracts one image of ``size``."""
-    here = str(Path(__file__).parent)
     code = (
-        f"import resource, sys, cv2; sys.path.insert(0, {here!r}); import benchmark_extraction as b, plloc;"
+        "import resource, cv2; import pipelines.benchmark_extraction as b, plloc;"
         f"m = plloc.load_model({weights!r}); w, h = map(int, {size!r}.split('x'));"
         "m.extract(b.load_image((w, h)));"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
     return float(out.stdout.strip().splitlines()[-1])
 
 
 def upal_rows(python: str, sizes, repeats: int) -> dict:
-    runner = Path(__file__).with_name("upal_runner.py")
     out = subprocess.run(
         [
             python,
-            str(runner),
+            "-m",
+            "pipelines.upal_runner",
             "--image",
-            str(IMAGE),
+            str(image_path()),
             "--repeats",
             str(repeats),
             "--sizes",
@@ -110,6 +102,7 @@ def upal_rows(python: str, sizes, repeats: int) -> dict:
         ],
         capture_output=True,
         text=True,
+        cwd=REPO,
     )
     if out.returncode != 0:
         print(f"official UPAL timing failed:\n{out.stderr[-1500:]}")
@@ -129,7 +122,7 @@ def main() -> None:
     ap.add_argument("--sizes", nargs="+", default=["800x800", "1536x1024", "640x427"])
     ap.add_argument("--upal-python", default=None, help="python of a venv with upal + points-lsd")
     ap.add_argument("--load", action="store_true", help="also under one competing CPU-bound process")
-    args = ap.parse_args()
+    args = parse(ap)
     import torch
 
     from plloc.extractor import cpu_has_native_bf16, cpu_supports_bf16, load_model

@@ -1,13 +1,13 @@
 """plloc's 3D lines against LIMAP 2.0's on the same split, in one run.
 
-    python pipelines/benchmark_lines3d.py [--scenes fountain castle] [--out /tmp/plloc_bl3d]
+    python -m pipelines.benchmark_lines3d [--scenes fountain castle] [--out /tmp/plloc_bl3d]
         [--limap-python PATH] [--all-views]
 
 Per scene (GT cameras, map from the even-indexed views, the odd ones held out and judged
 by ``plloc.evaluation_lines3d``):
 * plloc: ``triangulate_scene`` from scratch (extraction included), embedded model;
 * LIMAP 2.0, LSD + exhaustive pairing (its descriptor-free line matching), default options
-  (``pipelines/limap_runner.py`` in LIMAP's own venv);
+  (``python -m pipelines.limap_runner`` in LIMAP's own venv);
 * LIMAP 2.0 on plloc's 2D lines and line matches (LIMAP's scoring and filters on plloc's inputs).
 ``--all-views`` also times plloc and LIMAP (LSD + exhaustive) on every view of the scene.
 
@@ -29,6 +29,8 @@ import numpy as np
 import pycolmap
 
 import plloc
+from pipelines.common import REPO, parse
+from pipelines.evaluate_lines3d import held_out_views, scene_root
 from plloc.datasets.sevenscenes import reference_model
 from plloc.evaluation_lines3d import evaluate_held_out, near_ray_fraction
 from plloc.io import FeatureFile, MatchFile
@@ -37,11 +39,6 @@ from plloc.mapping.export import read_tracks
 from plloc.mapping.triangulation import triangulate_scene
 from plloc.pairs import read_pairs
 from plloc.runtime import cache_dir
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from evaluate_lines3d import SCENES, held_out_views  # noqa: E402
-
-RUNNER = Path(__file__).resolve().parent / "limap_runner.py"
 
 
 def limap_python(given: str | None) -> Path:
@@ -57,11 +54,21 @@ def limap_python(given: str | None) -> Path:
 
 
 def run_limap(py: Path, images: Path, model: Path, out: Path, lines_npz: Path | None = None) -> dict:
-    cmd = [str(py), str(RUNNER), "--images", str(images), "--model", str(model), "--out", str(out)]
+    cmd = [
+        str(py),
+        "-m",
+        "pipelines.limap_runner",
+        "--images",
+        str(images),
+        "--model",
+        str(model),
+        "--out",
+        str(out),
+    ]
     if lines_npz is not None:
         cmd += ["--lines-npz", str(lines_npz)]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
     secs = time.perf_counter() - t0
     if proc.returncode != 0:
         raise RuntimeError(f"LIMAP runner failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
@@ -93,7 +100,7 @@ def evaluate(segs, track_images, centers, views) -> dict:
 
 
 def scene(name: str, args, py: Path, model) -> None:
-    root = SCENES[name]
+    root = scene_root(name)
     images = root / "images"
     rec = pycolmap.Reconstruction(str(root / "sparse_gt"))
     by_name = {im.name: im for im in rec.images.values()}
@@ -164,7 +171,7 @@ def main() -> None:
     ap.add_argument("--limap-python", default=None, help="python of a venv with pylimap and pytlsd")
     ap.add_argument("--all-views", action="store_true")
     ap.add_argument("--weights", default=None)
-    args = ap.parse_args()
+    args = parse(ap)
     py = limap_python(args.limap_python)
     model = plloc.load_model(args.weights, max_keypoints=2048)
     for name in args.scenes:

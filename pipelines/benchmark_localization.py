@@ -1,7 +1,7 @@
 """Localization benchmarks on real data: fountain-P11 (even images map, odd ones query)
 and the TUM fr2_desk sequence (even frames map, odd frames query), plus per-query time.
 
-    python pipelines/benchmark_localization.py [--weights W] [--out /tmp/plloc_loc] [--loo]
+    python -m pipelines.benchmark_localization [--weights W] [--out /tmp/plloc_loc] [--loo]
         [--query-resize 1024]
 
 fountain-P11: plloc (map with `plloc triangulate`'s code from the GT poses of the even
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import time
 from pathlib import Path
 
@@ -27,18 +26,20 @@ import numpy as np
 import pycolmap
 
 import plloc
+from pipelines.common import data_path, localize_rootsift, parse, rootsift, triangulate_rootsift
 from plloc.datasets.sevenscenes import reference_model
 from plloc.localization import LocalizationMap, evaluate, localize, pose_errors
 from plloc.mapping.colmap import camera_and_poses
 from plloc.mapping.triangulation import triangulate_scene
 from plloc.pairs import pose_pairs
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rootsift import localize_rootsift, rootsift, triangulate_rootsift  # noqa: E402
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-FOUNTAIN = SHARED / "multiview" / "fountain-P11"
-TUM = SHARED / "sequences" / "tum_fr2_desk"
+def fountain_dir() -> Path:
+    return data_path("multiview", "fountain-P11")
+
+
+def tum_dir() -> Path:
+    return data_path("sequences", "tum_fr2_desk")
 
 
 def plloc_map(model, image_dir, poses, camera, map_names, out) -> LocalizationMap:
@@ -80,26 +81,28 @@ def result_errors(results, poses, names) -> list[tuple[float, float]]:
 
 
 def fountain(model, out: Path, loo: bool, query_resize: int | None = None, weights=None) -> None:
-    rec = pycolmap.Reconstruction(str(FOUNTAIN / "sparse_gt"))
+    rec = pycolmap.Reconstruction(str(fountain_dir() / "sparse_gt"))
     camera, poses = camera_and_poses(rec)
     names = sorted(poses)
     even, odd = names[::2], names[1::2]
-    lmap = plloc_map(model, FOUNTAIN / "images", poses, camera, even, out / "fountain")
-    res, tq = localize_queries(model, lmap, FOUNTAIN / "images", camera, even, odd)
+    lmap = plloc_map(model, fountain_dir() / "images", poses, camera, even, out / "fountain")
+    res, tq = localize_queries(model, lmap, fountain_dir() / "images", camera, even, odd)
     rows = {
         "plloc points+lines" if lines else "plloc points": result_errors(r, poses, odd)
         for lines, r in res.items()
     }
     if query_resize:
         small = plloc.load_model(weights, max_keypoints=model.config.max_keypoints, resize=query_resize)
-        r, tq_small = localize_queries(small, lmap, FOUNTAIN / "images", camera, even, odd, use_lines=True)
+        r, tq_small = localize_queries(
+            small, lmap, fountain_dir() / "images", camera, even, odd, use_lines=True
+        )
         rows[f"plloc p+l @{query_resize}"] = result_errors(r[True], poses, odd)
     # RootSIFT reference, same protocol
     t = time.perf_counter()
-    feats = {n: rootsift(FOUNTAIN / "images" / n) for n in names}
+    feats = {n: rootsift(fountain_dir() / "images" / n) for n in names}
     sub = reference_model({n: poses[n] for n in even}, camera, out / "rs_ref")
     pairs = pose_pairs({n: poses[n] for n in even}, num_neighbors=10, max_angle=90)
-    tri = triangulate_rootsift(sub, FOUNTAIN / "images", pairs, out / "rootsift", feats)
+    tri = triangulate_rootsift(sub, fountain_dir() / "images", pairs, out / "rootsift", feats)
     errs = []
     for n in odd:
         P = localize_rootsift(feats[n], tri, feats, pycolmap.Camera(**camera))
@@ -127,7 +130,7 @@ def fountain(model, out: Path, loo: bool, query_resize: int | None = None, weigh
         for n in names:
             r, _ = plloc_map_and_localize(
                 model,
-                FOUNTAIN / "images",
+                fountain_dir() / "images",
                 poses,
                 camera,
                 [m for m in names if m != n],
@@ -148,7 +151,7 @@ def tum(model, out: Path) -> None:
     from scipy.spatial.transform import Rotation
 
     vals = dict(
-        ln.split() for ln in (TUM / "intrinsics.txt").read_text().splitlines() if not ln.startswith("#")
+        ln.split() for ln in (tum_dir() / "intrinsics.txt").read_text().splitlines() if not ln.startswith("#")
     )
     K = np.array(
         [[float(vals["fx"]), 0, float(vals["cx"])], [0, float(vals["fy"]), float(vals["cy"])], [0, 0, 1]]
@@ -157,16 +160,20 @@ def tum(model, out: Path) -> None:
     img_dir = out / "tum_undistorted"
     img_dir.mkdir(parents=True, exist_ok=True)
     gt_rows = [
-        ln.split() for ln in (TUM / "groundtruth.txt").read_text().splitlines() if not ln.startswith("#")
+        ln.split()
+        for ln in (tum_dir() / "groundtruth.txt").read_text().splitlines()
+        if not ln.startswith("#")
     ]
     assoc = [
-        ln.split() for ln in (TUM / "associations.txt").read_text().splitlines() if not ln.startswith("#")
+        ln.split()
+        for ln in (tum_dir() / "associations.txt").read_text().splitlines()
+        if not ln.startswith("#")
     ]
     gt_by_ts = {float(r[0]): np.array(r[1:], float) for r in gt_rows}
     poses = {}
     for _ts, file, gts, _ in assoc:
         name = Path(file).name
-        img = cv2.imread(str(TUM / file))
+        img = cv2.imread(str(tum_dir() / file))
         cv2.imwrite(str(img_dir / name), cv2.undistort(img, K, dist))
         g = gt_by_ts[min(gt_by_ts, key=lambda x: abs(x - float(gts)))]
         R_c2w = Rotation.from_quat(g[3:7]).as_matrix()
@@ -197,7 +204,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_loc"))
     ap.add_argument("--loo", action="store_true", help="also the leave-one-out over all fountain images")
     ap.add_argument("--query-resize", type=int, default=None, help="also fountain queries at this long side")
-    args = ap.parse_args()
+    args = parse(ap)
     model = plloc.load_model(args.weights, max_keypoints=args.max_keypoints)
     fountain(model, args.out, args.loo, args.query_resize, args.weights)
     tum(model, args.out)

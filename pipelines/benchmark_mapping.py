@@ -1,6 +1,6 @@
 """Known-pose mapping on fountain-P11: plloc (points + 3D lines) vs OpenCV RootSIFT, one run.
 
-    python pipelines/benchmark_mapping.py [--weights W] [--max-keypoints 2048] [--out /tmp/plloc_fountain]
+    python -m pipelines.benchmark_mapping [--weights W] [--max-keypoints 2048] [--out /tmp/plloc_fountain]
 
 Both pipelines use the 11 images (1536 x 1024), the GT cameras of ``sparse_gt``, pairs
 from the known poses (10 nearest cameras), verification against the known poses
@@ -20,32 +20,31 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 import plloc
+from pipelines.common import data_path, parse, rootsift, triangulate_rootsift
 from plloc.mapping.colmap import pose_matrix, read_reference
 from plloc.mapping.triangulation import triangulate_scene
 from plloc.pairs import pose_pairs
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rootsift import rootsift, triangulate_rootsift  # noqa: E402
 
-SCENE = Path(__file__).resolve().parents[2] / "shared" / "data" / "multiview" / "fountain-P11"
+def scene_dir() -> Path:
+    return data_path("multiview", "fountain-P11")
 
 
 def rootsift_baseline(out: Path, n: int = 2048, guided: bool = False) -> dict:
     t0 = time.perf_counter()
-    rec = read_reference(SCENE / "sparse_gt")
-    feats = {im.name: rootsift(SCENE / "images" / im.name, n) for im in rec.images.values()}
+    rec = read_reference(scene_dir() / "sparse_gt")
+    feats = {im.name: rootsift(scene_dir() / "images" / im.name, n) for im in rec.images.values()}
     pairs = pose_pairs(
         {im.name: pose_matrix(im) for im in rec.images.values()}, num_neighbors=10, max_angle=90
     )
     shutil.rmtree(out, ignore_errors=True)
-    tri = triangulate_rootsift(rec, SCENE / "images", pairs, out, feats, guided=guided)
+    tri = triangulate_rootsift(rec, scene_dir() / "images", pairs, out, feats, guided=guided)
     errs = [p.error for p in tri.points3D.values()]
     return {
         "points3D": tri.num_points3D(),
@@ -62,7 +61,7 @@ def main() -> None:
     ap.add_argument("--weights", default=None)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_fountain"))
-    args = ap.parse_args()
+    args = parse(ap)
     rows = {
         "OpenCV RootSIFT": rootsift_baseline(args.out / "rootsift", args.max_keypoints),
         "RootSIFT guided": rootsift_baseline(args.out / "rootsift_guided", args.max_keypoints, guided=True),
@@ -72,7 +71,9 @@ def main() -> None:
         out = args.out / name.replace(" --", "_")
         shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
-        res = triangulate_scene(SCENE / "images", SCENE / "sparse_gt", out, model=model, guided=guided)
+        res = triangulate_scene(
+            scene_dir() / "images", scene_dir() / "sparse_gt", out, model=model, guided=guided
+        )
         s = res.summary()
         rows[name] = {
             "points3D": s["points3D"],

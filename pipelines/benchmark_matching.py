@@ -1,6 +1,6 @@
 """Matching speed: point mutual NN and the Sinkhorn line matcher, one run.
 
-    python pipelines/benchmark_matching.py [--repeats 7]
+    python -m pipelines.benchmark_matching [--repeats 7]
 
 Random L2-normalised 128-d descriptors (timing does not depend on content): points
 2048 x 2048; lines 1000 x 1000 and 3000 x 3000 (endpoint descriptors L x 2 x 128) with
@@ -11,16 +11,12 @@ Prints median milliseconds and the torch thread count.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from pipelines.common import parse, timeit
 from plloc.matching import LineMatchConfig, homography_line_mask, match_lines, match_points
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark_extraction import timeit  # noqa: E402  (one timing helper for the benchmarks)
 
 
 def unit(x):
@@ -30,7 +26,7 @@ def unit(x):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
-    args = ap.parse_args()
+    args = parse(ap)
     rng = np.random.default_rng(0)
     conf = LineMatchConfig()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; OT {conf.iterations} iterations")

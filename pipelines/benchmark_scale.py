@@ -1,6 +1,6 @@
 """How plloc's unknown-pose pipeline grows with the number of images.
 
-    python pipelines/benchmark_scale.py [--sizes 25 50 100 200] [--out /tmp/plloc_scale] [--fountain]
+    python -m pipelines.benchmark_scale [--sizes 25 50 100 200] [--out /tmp/plloc_scale] [--fountain]
         [--skip-sfm]
 
 For each size, a synthetic collection of that many 640 x 480 views of plloc's generated
@@ -24,7 +24,7 @@ import sys
 import time
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+from pipelines.common import data_path, parse
 
 
 def rss_mb() -> float:
@@ -93,7 +93,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=0, help="also time extract + match with N Ray workers")
     ap.add_argument("--skip-sfm", action="store_true", help="extraction, pairs and matching only")
     ap.add_argument("--child", nargs=2, default=None, help=argparse.SUPPRESS)  # images out
-    args = ap.parse_args()
+    args = parse(ap)
     if args.child:  # one size, in its own process (clean peak-memory figures)
         row = run_one(Path(args.child[0]), Path(args.child[1]), args.num_matched, not args.skip_sfm)
         print(json.dumps(row))
@@ -105,7 +105,7 @@ def main() -> None:
         )
     if args.fountain:
         jobs.append(
-            ("fountain-P11", SHARED / "multiview" / "fountain-P11" / "images", args.out / "run_fountain")
+            ("fountain-P11", data_path("multiview", "fountain-P11", "images"), args.out / "run_fountain")
         )
     print(f"{'collection':<16}{'images':>7}{'pairs':>7}{'extract s':>10}{'match s':>9}{'(e+m)/img s':>12}"
           f"{'SfM+lines s':>12}{'registered':>11}{'peak MB e / m / all':>21}")  # fmt: skip

@@ -1,7 +1,7 @@
 """The mission's command at full size: a synthetic 7-Scenes scene the size of Stairs
 (2000 training frames, 1000 test frames, 640 x 480) through ``plloc localize --scene``.
 
-    python pipelines/benchmark_stairs.py [--sizes 2000:1000] [--root /tmp/plloc_stairs]
+    python -m pipelines.benchmark_stairs [--sizes 2000:1000] [--root /tmp/plloc_stairs]
 
 For each size TRAIN:TEST, plloc's synthetic room (``plloc.synthetic.write_7scenes``, one
 camera path per split; rendered once, resumable) is mapped and localized by
@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from pipelines.common import parse
+
 
 def parse_size(text: str) -> tuple[int, int]:
     try:
@@ -42,7 +44,7 @@ def main() -> None:
     ap.add_argument("--root", type=Path, default=Path("/tmp/plloc_stairs"))
     ap.add_argument("--render-workers", type=int, default=2)
     ap.add_argument("extra", nargs="*", help="further options for plloc localize (after --)")
-    args = ap.parse_args()
+    args = parse(ap)
 
     from plloc.runtime import format_stages
     from plloc.synthetic import write_7scenes

@@ -1,6 +1,6 @@
 """Feature quality of a model vs ALIKED-n16 (points) and OpenCV's LSD (lines).
 
-    python pipelines/evaluate_features.py [--weights W] [--side 800] [--max-keypoints 1024]
+    python -m pipelines.evaluate_features [--weights W] [--side 800] [--max-keypoints 1024]
 
 On the real homography pairs boat 1->2, graf 1->2 and graf 1->3, images resized to
 ``--side`` px on the long side (INTER_AREA), GT homographies scaled to match:
@@ -15,12 +15,12 @@ Default --weights: the embedded model. Prints a table and the model / reference 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 import plloc
+from pipelines.common import data_path, parse
 from plloc.evaluation import (
     corner_error,
     estimate_homography,
@@ -31,12 +31,11 @@ from plloc.evaluation import (
 )
 from plloc.matching import match_points
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 PAIRS = [("boat", 1, 2), ("graf", 1, 2), ("graf", 1, 3)]
 
 
 def load(scene: str, i: int, side: int) -> tuple[np.ndarray, float]:
-    img = cv2.cvtColor(cv2.imread(str(SHARED / "homography" / scene / f"img{i}.png")), cv2.COLOR_BGR2RGB)
+    img = cv2.cvtColor(cv2.imread(str(data_path("homography", scene, f"img{i}.png"))), cv2.COLOR_BGR2RGB)
     s = side / max(img.shape[:2])
     if s != 1:
         img = cv2.resize(
@@ -62,12 +61,13 @@ def point_metrics(f0, f1, H):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", default=None, help="model to evaluate (default: embedded)")
-    ap.add_argument("--reference", default=str(SHARED / "teachers" / "aliked-n16.pth"))
+    ap.add_argument("--reference", default=None, help="default: ALIKED-n16 (teachers/aliked-n16.pth)")
     ap.add_argument("--side", type=int, default=800)
     ap.add_argument("--max-keypoints", type=int, default=1024)
     ap.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"])
     ap.add_argument("--nms", type=int, default=None, help="DKD NMS radius of the model (default: plloc's)")
-    args = ap.parse_args()
+    args = parse(ap)
+    args.reference = args.reference or str(data_path("teachers", "aliked-n16.pth"))
     models = {
         "model": plloc.load_model(
             args.weights, max_keypoints=args.max_keypoints, precision=args.precision, nms_radius=args.nms
@@ -81,7 +81,7 @@ def main() -> None:
     lines = {k: [] for k in ("model", "OpenCV LSD")}
     for scene, a, b in PAIRS:
         (i0, s0), (i1, s1) = load(scene, a, args.side), load(scene, b, args.side)
-        H = load_oxford_homography(SHARED / "homography" / scene / f"H{a}to{b}p", s0, s1)
+        H = load_oxford_homography(data_path("homography", scene, f"H{a}to{b}p"), s0, s1)
         size0, size1 = (i0.shape[1], i0.shape[0]), (i1.shape[1], i1.shape[0])
         for name, model in models.items():
             f0, f1 = model.extract(i0), model.extract(i1)

@@ -1,6 +1,6 @@
 """3D line maps judged in views they were not built from (``plloc.evaluation_lines3d``).
 
-    python pipelines/evaluate_lines3d.py [--scenes castle fountain synthetic] [--out /tmp/plloc_l3d]
+    python -m pipelines.evaluate_lines3d [--scenes castle fountain synthetic] [--out /tmp/plloc_l3d]
         [--lift '{"min_views": 3}'] [--perturb 0.01] [--all-views]
 
 For each scene the map is built by plloc's known-pose pipeline (``triangulate_scene``,
@@ -28,6 +28,7 @@ import numpy as np
 import pycolmap
 
 import plloc
+from pipelines.common import data_path, parse
 from plloc.datasets.sevenscenes import reference_model
 from plloc.evaluation_lines3d import (
     HeldOutView,
@@ -41,11 +42,12 @@ from plloc.mapping.export import read_tracks
 from plloc.mapping.lines3d import LiftConfig
 from plloc.mapping.triangulation import triangulate_scene
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-SCENES = {
-    "castle": SHARED / "validation" / "castle-P19",
-    "fountain": SHARED / "multiview" / "fountain-P11",
-}
+SCENES = {"castle": ("validation", "castle-P19"), "fountain": ("multiview", "fountain-P11")}
+
+
+def scene_root(name: str) -> Path:
+    """The folder of a real scene (``SCENES``) under the data folder."""
+    return data_path(*SCENES[name])
 
 
 def scene_data(name: str, out: Path):
@@ -58,7 +60,7 @@ def scene_data(name: str, out: Path):
             write_eth3d(root, n_images=12, n_scan=1000)
         base = root / "synthetic"
         return base / "images", base / "dslr_calibration_undistorted"
-    return SCENES[name] / "images", SCENES[name] / "sparse_gt"
+    return scene_root(name) / "images", scene_root(name) / "sparse_gt"
 
 
 def held_out_views(rec: pycolmap.Reconstruction, images: Path, names: list[str]) -> list[HeldOutView]:
@@ -127,7 +129,7 @@ def main() -> None:
     ap.add_argument("--lift", default="{}", help="LiftConfig fields as JSON (option selection on castle)")
     ap.add_argument("--perturb", type=float, default=0.0)
     ap.add_argument("--all-views", action="store_true")
-    args = ap.parse_args()
+    args = parse(ap)
     model = plloc.load_model(args.weights, max_keypoints=2048)
     lift = LiftConfig(**json.loads(args.lift))
     print(f"lift options: {lift}")

@@ -1,8 +1,8 @@
 """Matching evaluation on the real homography pairs (boat 1->2, graf 1->2 .. 1->6).
 
-    python pipelines/evaluate_matching.py [--weights W] [--resize 800] [--max-keypoints 2048]
+    python -m pipelines.evaluate_matching [--weights W] [--resize 800] [--max-keypoints 2048]
 
-Default weights: plloc's embedded model, else ALIKED-n16 from ../shared (endpoint
+Default weights: plloc's embedded model, else ALIKED-n16 from the data folder (endpoint
 descriptors of ALIKED + classical LSD lines). Prints, per pair:
 * points: mutual-NN matches, precision at 3 px under the GT homography, homography
   corner error of a PoseLib RANSAC fit (and AUC at 1/3/5 px over the pairs);
@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 import plloc
+from pipelines.common import data_path, parse
 from plloc.evaluation import (
     corner_error,
     estimate_homography,
@@ -33,7 +34,6 @@ from plloc.evaluation import (
 )
 from plloc.matching import guided_line_mask, match_lines, match_points, two_view_geometry
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 PAIRS = [("boat", 1, 2)] + [("graf", 1, k) for k in range(2, 7)]
 
 
@@ -51,7 +51,7 @@ def default_weights() -> str | None:
         embedded_weights()
         return None
     except FileNotFoundError:
-        return str(SHARED / "teachers" / "aliked-n16.pth")
+        return str(data_path("teachers", "aliked-n16.pth"))
 
 
 def line_stats(f0, f1, m, H, top=100):
@@ -84,7 +84,7 @@ def main() -> None:
     ap.add_argument("--resize", type=int, default=800)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--sweep", action="store_true")
-    args = ap.parse_args()
+    args = parse(ap)
     weights = args.weights or default_weights()
     model = plloc.load_model(weights, max_keypoints=args.max_keypoints, resize=args.resize)
     print(
@@ -95,14 +95,14 @@ def main() -> None:
     def feats(scene, i):
         key = f"{scene}/img{i}"
         if key not in cache:  # in memory only: a file cache keyed by name could outlive the model
-            cache[key] = model.extract(read_rgb(SHARED / "homography" / scene / f"img{i}.png"))
+            cache[key] = model.extract(read_rgb(data_path("homography", scene, f"img{i}.png")))
         return cache[key]
 
     variants = [("OT", {}, False), ("NN", {"method": "nn"}, False), ("OT+geom", {}, True)]
     rows = {}
     for scene, a, b in PAIRS:
         f0, f1 = feats(scene, a), feats(scene, b)
-        H = load_oxford_homography(SHARED / "homography" / scene / f"H{a}to{b}p")
+        H = load_oxford_homography(data_path("homography", scene, f"H{a}to{b}p"))
         rows[f"{scene} {a}->{b}"] = evaluate_pair(f0, f1, H, variants)
 
     print(
@@ -129,7 +129,7 @@ def main() -> None:
                 out = []
                 for scene, k in (("boat", 2), ("graf", 2)):
                     f0, f1 = feats(scene, 1), feats(scene, k)
-                    H = load_oxford_homography(SHARED / "homography" / scene / f"H1to{k}p")
+                    H = load_oxford_homography(data_path("homography", scene, f"H1to{k}p"))
                     lm, _, _ = match_lines(
                         f0.line_descriptors, f1.line_descriptors, temperature=temp, bin_similarity=bins
                     )

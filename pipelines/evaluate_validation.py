@@ -1,7 +1,7 @@
 """Model selection on validation data only: castle-P19 (real, GT cameras) and synthetic
 warps of held-out training images over the full range of rotation, scale and perspective.
 
-    python pipelines/evaluate_validation.py [--weights A.pt B.pt ...] [--no-reference]
+    python -m pipelines.evaluate_validation [--weights A.pt B.pt ...] [--no-reference]
         [--resize 1024] [--max-keypoints 2048] [--gaps 1 2 3 4] [--nms R] [--temperature T]
         [--pose-seeds N] [--no-castle] [--no-synthetic] [--eth3d]
 
@@ -46,6 +46,7 @@ import numpy as np
 import pycolmap
 
 import plloc
+from pipelines.common import REPO, data_path, parse
 from plloc.evaluation import corner_error, estimate_homography, line_repeatability, point_errors, pose_auc
 from plloc.geometry import sampson_error, shift_homography
 from plloc.mapping.colmap import fundamental_from_poses, pose_matrix
@@ -53,9 +54,18 @@ from plloc.matching import match_points
 from plloc.train.data import find_images
 from plloc.train.trainer import TrainConfig
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
-CASTLE = SHARED / "validation" / "castle-P19"
+
+def castle() -> Path:
+    """The validation scene castle-P19 (19 views, GT cameras) under the data folder."""
+    return data_path("validation", "castle-P19")
+
+
+def need_castle() -> Path:
+    if not castle().is_dir():
+        sys.exit(f"castle-P19 not found at {castle()}: give the data folder (--data-root or $PLLOC_DATA).")
+    return castle()
+
+
 ROTATIONS = (0, 45, 90, 135, 180)
 SCALES = (0.5, 1.0, 2.0)
 
@@ -234,9 +244,9 @@ def summarise_castle(res: dict) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", nargs="*", default=["embedded"], help="models ('embedded' = default)")
-    ap.add_argument("--reference", default=str(SHARED / "teachers" / "aliked-n16.pth"))
+    ap.add_argument("--reference", default=None, help="default: ALIKED-n16 (teachers/aliked-n16.pth)")
     ap.add_argument("--no-reference", action="store_true", help="skip ALIKED-n16")
-    ap.add_argument("--config", default=str(ROOT / "pipelines" / "train" / "cpu_v2.json"))
+    ap.add_argument("--config", default=str(REPO / "pipelines" / "train" / "stage5.json"))
     ap.add_argument("--resize", type=int, default=1024)
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--gaps", type=int, nargs="+", default=[1, 2, 3, 4])
@@ -262,11 +272,11 @@ def main() -> None:
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--no-castle", action="store_true")
     ap.add_argument("--eth3d", action="store_true", help="also triangulate the synthetic ETH3D-style scene")
-    args = ap.parse_args()
+    args = parse(ap)
     if args.pose_seeds < 1:
         sys.exit(f"--pose-seeds must be >= 1, got {args.pose_seeds}.")
-    if not CASTLE.is_dir():
-        sys.exit(f"castle-P19 not found at {CASTLE} (../shared/data/validation).")
+    CASTLE = need_castle()
+    args.reference = args.reference or str(data_path("teachers", "aliked-n16.pth"))
 
     if args.temperature is not None:
         if not args.temperature > 0:

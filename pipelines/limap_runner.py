@@ -2,11 +2,11 @@
 
 This is a standalone script for LIMAP's own virtual environment (package ``pylimap``
 2.0.0, imported as ``limap``, with ``pycolmap`` 4.2.0). It needs neither torch nor an
-installed plloc (it imports ``plloc.interop.limap`` from this repository),
-so that a benchmark can run it in a subprocess next to plloc's mapping and compare the two
-sets of 3D lines on the same images and poses:
+installed plloc (run from the repository root, it imports ``plloc.interop.limap`` from the
+checkout), so that a benchmark can run it in a subprocess next to plloc's mapping and compare
+the two sets of 3D lines on the same images and poses:
 
-    /work/venvs/limap/bin/python pipelines/limap_runner.py \\
+    /work/venvs/limap/bin/python -m pipelines.limap_runner \\
         --images DIR --model SPARSE_DIR --out OUT.npz \\
         [--lines-npz IN.npz] [--num-neighbors N] [--num-threads T]
 
@@ -71,8 +71,7 @@ import pycolmap
 from limap.image.line.register_detector import DetectorOptions, get_detector
 
 # plloc's LIMAP glue needs only numpy, h5py and pycolmap: importable here without torch
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from plloc.interop.limap import build_structure_db, collect_tracks  # noqa: E402
+from plloc.interop.limap import build_structure_db, collect_tracks
 
 # ----------------------------------------------------------------------------- inputs
 

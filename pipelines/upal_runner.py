@@ -1,14 +1,15 @@
 """Time the official UPAL release (PyPI ``upal`` 0.1.0 + ``points-lsd`` 0.1.0) on the CPU.
 
-A standalone script for the release's own virtual environment: it does not import plloc
-and needs neither internet nor weights. plloc's extraction benchmark runs it in a
-subprocess so that both extractors are timed in one run on the same machine:
+A script for the release's own virtual environment: of this repository it imports only
+``pipelines.common``'s timing helper (not plloc), and it needs neither internet nor weights.
+plloc's extraction benchmark runs it in a subprocess so that both extractors are timed in one
+run on the same machine:
 
-    python pipelines/benchmark_extraction.py --upal-python /work/venvs/upal/bin/python
+    python -m pipelines.benchmark_extraction --upal-python /work/venvs/upal/bin/python
 
-which calls
+which calls, from the repository root,
 
-    /work/venvs/upal/bin/python pipelines/upal_runner.py --image IMG.jpg --repeats N \\
+    /work/venvs/upal/bin/python -m pipelines.upal_runner --image IMG.jpg --repeats N \\
         --sizes 800x800 1536x1024 640x427
 
 For each ``WxH`` the image is read with OpenCV, converted to RGB and resized to exactly
@@ -43,15 +44,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 from upal import UPAL
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmark_extraction import timeit  # noqa: E402 (plain timing helper: no plloc import)
+from pipelines.common import timeit  # (numpy only: plloc is not imported)
 
 
 def log(msg: str) -> None:

@@ -106,7 +106,7 @@ def run(
             "Distributed extraction needs a model from plloc.load_model (its workers load it too)."
         )
     with stage_file(output, identity, "features", overwrite, weights_file=extractor.weights_file) as h5:
-        from .distributed import merge_shards
+        from .shards import merge_shards
 
         merge_shards(h5, output, identity)  # what the workers of a killed run finished
         stored = feature_entries(h5)

@@ -179,7 +179,7 @@ def run(
         check_pairs(pairs, ff.names, features)
         identity = {"stage": "matches", "matching": conf.to_dict(), "features": ff.identity_digest}
         with stage_file(output, identity, "matches", overwrite) as out:
-            from .distributed import merge_shards
+            from .shards import merge_shards
 
             merge_shards(out, output, identity)  # what the workers of a killed run finished
             stored = match_entries(out)

@@ -1,7 +1,4 @@
-"""Diagnostics under pipelines/ that the model card's tables rely on."""
-
-import sys
-from pathlib import Path
+"""Diagnostics under pipelines/dev/ that docs/experiments.md relies on."""
 
 import pytest
 
@@ -9,11 +6,9 @@ import plloc
 
 from .conftest import shared_path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
-
 
 def test_descriptor_cosine_to_teacher():
-    import evaluate_cosine as ec
+    from pipelines.dev import evaluate_cosine as ec
 
     image = shared_path("train", "bsds500", "test", "100007.jpg")  # held out of training
     teacher = plloc.load_model(shared_path("teachers", "aliked-n32.pth"), device="cpu", precision="fp32")

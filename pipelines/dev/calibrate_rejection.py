@@ -1,7 +1,7 @@
 """Measure when a localization result should be refused: inlier counts and inlier ratios
 of right queries and of queries from another scene (validation data only).
 
-    python pipelines/calibrate_rejection.py [--out /tmp/plloc_reject] [--wrong 40]
+    python -m pipelines.dev.calibrate_rejection [--out /tmp/plloc_reject] [--wrong 40]
 
 Maps: castle-P19 (validation scene: even views map from the GT poses, odd views are the
 right queries) and a synthetic 7-Scenes-style room (plloc's generator: training frames
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-import sys
 from pathlib import Path
 
 import cv2
@@ -25,14 +24,14 @@ import numpy as np
 import pycolmap
 
 import plloc
+from pipelines.common import data_path, parse
+from pipelines.evaluate_validation import need_castle
 from plloc.datasets.sevenscenes import read_camera, read_split, reference_model
 from plloc.localization import LocalizationConfig, LocalizationMap, localize_one, pose_errors
 from plloc.mapping.colmap import camera_and_poses
 from plloc.mapping.triangulation import triangulate_scene
 from plloc.synthetic import write_7scenes
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
-CASTLE = SHARED / "validation" / "castle-P19"
 OFF = LocalizationConfig(min_inliers=3, min_inlier_ratio=0.0)
 
 
@@ -82,12 +81,11 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_reject"))
     ap.add_argument("--wrong", type=int, default=40, help="BSDS500 test images used as wrong-scene queries")
     ap.add_argument("--weights", default=None)
-    args = ap.parse_args()
-    if not CASTLE.is_dir():
-        sys.exit(f"castle-P19 not found at {CASTLE}.")
+    args = parse(ap)
+    CASTLE = need_castle()
     shutil.rmtree(args.out, ignore_errors=True)
     model = plloc.load_model(args.weights, max_keypoints=2048)
-    bsds = sorted((SHARED / "train" / "bsds500" / "test").glob("*.jpg"))[: args.wrong]
+    bsds = sorted(data_path("train", "bsds500", "test").glob("*.jpg"))[: args.wrong]
     wrong = [(p.name, img, guessed_camera(img)) for p in bsds for img in [rgb(p)]]
 
     rec = pycolmap.Reconstruction(str(CASTLE / "sparse_gt"))

@@ -1,32 +1,30 @@
 """Descriptor cosine to a teacher: how closely a plloc model's descriptors follow ALIKED-n32's
 (the distillation target) at the model's own keypoints, on validation images only.
 
-    python pipelines/evaluate_cosine.py [--weights W.pt ...] [--teacher T.pth] [--config C.json]
+    python -m pipelines.dev.evaluate_cosine [--weights W.pt ...] [--teacher T.pth] [--config C.json]
 
 Per image: the model's top ``--max-keypoints`` keypoints (DKD on its score map, the extractor's
 NMS radius), the descriptors of the model and of the teacher (each network's SDDH on its own
 feature map) at those keypoints, the median cosine between the two. Printed: the mean of the
 per-image medians over 5 castle-P19 views seen at ``--resize`` px on the long side, and over the
 images the training config holds out (``--config``, its "holdout": 8 BSDS500 test images in
-``pipelines/train/cpu_v2.json`` and the runs after it) at their own size. fp32 throughout, so the
+``pipelines/train/stage5.json``) at their own size. fp32 throughout, so the
 figure does not depend on the CPU's bf16 support.
 
-A diagnostic of the model card (the "cosine castle / BSDS" columns); it reads ../shared and
-exits with a message when that is absent.
+A diagnostic of docs/experiments.md (the descriptor-cosine reads); it reads the data folder
+(--data-root / $PLLOC_DATA) and exits with a message when that is absent.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import evaluate_validation as ev  # noqa: E402
-
+import pipelines.evaluate_validation as ev
+from pipelines.common import REPO, data_path, parse
 from plloc.image import read_image, to_float_rgb  # noqa: E402
 from plloc.models.upal import dkd  # noqa: E402
 from plloc.train.trainer import TrainConfig  # noqa: E402
@@ -56,20 +54,19 @@ def median_cosines(
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", nargs="+", default=["embedded"], help="plloc models, or embedded")
-    ap.add_argument("--teacher", default=str(ev.SHARED / "teachers" / "aliked-n32.pth"))
+    ap.add_argument("--teacher", default=None, help="default: ALIKED-n32 (teachers/aliked-n32.pth)")
     ap.add_argument(
         "--config",
-        default=str(ev.ROOT / "pipelines" / "train" / "cpu_v2.json"),
+        default=str(REPO / "pipelines" / "train" / "stage5.json"),
         help="training config whose held-out images are used",
     )
     ap.add_argument("--resize", type=int, default=1024, help="long side of the castle-P19 views")
     ap.add_argument("--max-keypoints", type=int, default=1024)
-    args = ap.parse_args()
+    args = parse(ap)
     if args.max_keypoints < 1 or args.resize < 64:
         ap.error("--max-keypoints must be at least 1 and --resize at least 64 (pixels).")
-    if not ev.CASTLE.is_dir():
-        sys.exit(f"castle-P19 not found at {ev.CASTLE} (../shared/data/validation).")
-    castle = [ev.CASTLE / "images" / n for n in CASTLE_VIEWS]
+    castle = [ev.need_castle() / "images" / n for n in CASTLE_VIEWS]
+    args.teacher = args.teacher or str(data_path("teachers", "aliked-n32.pth"))
     held = ev.holdout_images(TrainConfig.from_file(args.config))
     teacher = ev.load_or_exit(args.teacher, "--teacher", precision="fp32")
     # every model before any work, so that a bad file is refused at once

@@ -3,7 +3,7 @@ ETH3D-style scene (seeds 1-5 by default; the test suite's scene is seed 0), with
 reference poses and with poses perturbed like real ones, for fixed limits and the adaptive
 observation filter (``TriangulationConfig.adaptive_limit``).
 
-    python pipelines/evaluate_reproj_limit.py [--seeds 1 2 3 4 5] [--limits 1 2 4]
+    python -m pipelines.dev.evaluate_reproj_limit [--seeds 1 2 3 4 5] [--limits 1 2 4]
         [--noise 0:0 0.05:2 0.1:5] [--out /tmp/plloc_reproj_limit]
 
 Per seed: 8 views of 1280 x 960, the embedded model at 1024 keypoints; features and matches
@@ -26,6 +26,7 @@ import pycolmap
 from scipy.spatial.transform import Rotation
 
 import plloc
+from pipelines.common import parse
 from plloc.datasets.eth3d import accuracy_completeness, scan_points, scene_paths
 from plloc.datasets.sevenscenes import reference_model
 from plloc.mapping.colmap import camera_and_poses
@@ -53,7 +54,7 @@ def main() -> None:
     ap.add_argument("--limits", type=float, nargs="+", default=[1.0, 2.0, 4.0])
     ap.add_argument("--noise", nargs="+", default=["0:0", "0.05:2", "0.1:5"], help="DEG:MM per level")
     ap.add_argument("--out", type=Path, default=Path("/tmp/plloc_reproj_limit"))
-    args = ap.parse_args()
+    args = parse(ap)
     try:
         levels = [tuple(float(v) for v in n.split(":")) for n in args.noise]
     except ValueError:

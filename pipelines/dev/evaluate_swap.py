@@ -2,7 +2,8 @@
 SDDH on its own feature map), so the gap between two models can be split into detection and
 description. Validation data only, the protocol of ``evaluate_validation.py``.
 
-    python pipelines/evaluate_swap.py [--weights A.pt] [--other B.pt] [--resize 1024] [--max-keypoints 2048]
+    python -m pipelines.dev.evaluate_swap [--weights A.pt] [--other B.pt] [--resize 1024]
+        [--max-keypoints 2048]
 
 Rows: S = the embedded model (or --weights), O = a second plloc model (--other, e.g. a
 candidate checkpoint), T16 / T32 = ALIKED-n16 / -n32 through plloc.
@@ -11,18 +12,15 @@ candidate checkpoint), T16 / T32 = ALIKED-n16 / -n32 through plloc.
 from __future__ import annotations
 
 import argparse
-import sys
 import types
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pycolmap
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import evaluate_validation as ev  # noqa: E402
-
+import pipelines.evaluate_validation as ev
+from pipelines.common import data_path, parse
 from plloc.image import to_float_rgb  # noqa: E402
 from plloc.models.upal import dkd  # noqa: E402
 
@@ -35,26 +33,25 @@ def main() -> None:
     ap.add_argument("--other", default=None, help="a second model O, swapped with S")
     ap.add_argument("--resize", type=int, default=1024)
     ap.add_argument("--max-keypoints", type=int, default=2048)
-    args = ap.parse_args()
-    if not ev.CASTLE.is_dir():
-        sys.exit(f"castle-P19 not found at {ev.CASTLE} (../shared/data/validation).")
+    args = parse(ap)
+    CASTLE = ev.need_castle()
     weights = {
         "S": args.weights,
-        "T16": ev.SHARED / "teachers" / "aliked-n16.pth",
-        "T32": ev.SHARED / "teachers" / "aliked-n32.pth",
+        "T16": data_path("teachers", "aliked-n16.pth"),
+        "T32": data_path("teachers", "aliked-n32.pth"),
     }
     combos = list(COMBOS)
     if args.other is not None:
         weights["O"] = args.other
         combos += [("O", "O"), ("S", "O"), ("O", "S")]
     models = {k: ev.load_or_exit(w, "--weights / --other") for k, w in weights.items()}
-    rec = pycolmap.Reconstruction(str(ev.CASTLE / "sparse_gt"))
+    rec = pycolmap.Reconstruction(str(CASTLE / "sparse_gt"))
     pairs = ev.castle_pairs(rec, [1, 2, 3, 4])
     names = sorted({n for _, a, b in pairs for n in (a, b)})
     feats: dict = {c: {} for c in combos}
     with torch.inference_mode():
         for n in names:
-            img = cv2.cvtColor(cv2.imread(str(ev.CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
+            img = cv2.cvtColor(cv2.imread(str(CASTLE / "images" / n)), cv2.COLOR_BGR2RGB)
             # the extractor's own input (resize, memory format); scale: network pixels -> full-size
             # pixels (a CPU script: the keypoints are read back with .numpy())
             _, x, scale = models["S"]._network_input(to_float_rgb(img), args.resize)

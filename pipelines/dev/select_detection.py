@@ -1,6 +1,6 @@
 """Pick keypoint-detection options for a model on held-out images (never the test pairs).
 
-    python pipelines/select_detection.py [--weights W] [--config pipelines/train/cpu.json]
+    python -m pipelines.dev.select_detection [--weights W] [--config pipelines/train/stage1.json]
         [--warps 8] [--size 480] [--nms 2 3 4]
 
 The held-out images of a training config (its ``holdout`` list, images the trainer never
@@ -16,24 +16,18 @@ pairs stay for ``evaluate_features.py``.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 import plloc
+from pipelines.common import REPO, data_path, parse
+from pipelines.evaluate_features import point_metrics  # the same MNN / MMA / corner-error protocol
 from plloc.evaluation import pose_auc
 from plloc.geometry import shift_homography
 from plloc.train.data import find_images, photometric
 from plloc.train.homography import HomographyParams, random_homography
 from plloc.train.trainer import TrainConfig
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from evaluate_features import point_metrics  # noqa: E402  (the same MNN / MMA / corner-error protocol)
-
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
 
 
 def make_pairs(conf: TrainConfig, warps: int, size: int, seed: int = 7) -> list[tuple]:
@@ -75,14 +69,14 @@ def evaluate(model, pairs) -> tuple[float, list[float]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", default=None, help="model to tune (default: embedded)")
-    ap.add_argument("--config", default=str(ROOT / "pipelines" / "train" / "cpu.json"))
-    ap.add_argument("--reference", default=str(SHARED / "teachers" / "aliked-n16.pth"))
+    ap.add_argument("--config", default=str(REPO / "pipelines" / "train" / "stage1.json"))
+    ap.add_argument("--reference", default=None, help="default: ALIKED-n16 (teachers/aliked-n16.pth)")
     ap.add_argument("--warps", type=int, default=8)
     ap.add_argument("--size", type=int, default=480)
     ap.add_argument("--max-keypoints", type=int, default=1024)
     ap.add_argument("--nms", type=int, nargs="+", default=[2, 3, 4])
-    args = ap.parse_args()
-
+    args = parse(ap)
+    args.reference = args.reference or str(data_path("teachers", "aliked-n16.pth"))
     pairs = make_pairs(TrainConfig.from_file(args.config), args.warps, args.size)
     print(f"{len(pairs)} held-out synthetic pairs at {args.size} px, {args.max_keypoints} keypoints")
     print(f"{'':<28}{'MMA@3':>7} | {'H AUC@1/3/5':>20}")

@@ -19,6 +19,7 @@ lifting; COLMAP's triangulation handles the distortion itself.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -136,11 +137,21 @@ ADAPTIVE_FACTOR = 3.0
 ADAPTIVE_FLOOR = 2.0  # px at the resolution the network saw
 
 
-def network_scale(features: Path, names) -> float:
+@contextlib.contextmanager
+def _opened(features: str | Path | FeatureFile):
+    """``features`` as an open ``FeatureFile``: the caller's own (left open), or opened here."""
+    if isinstance(features, FeatureFile):
+        yield features
+    else:
+        with FeatureFile(features) as ff:
+            yield ff
+
+
+def network_scale(features: str | Path | FeatureFile, names) -> float:
     """Median over ``names`` of (original image long side) / (long side the network saw), from
     the extractor options in the features file's identity (1.0 for features plloc did not
     extract, e.g. converted from hloc)."""
-    with FeatureFile(features) as ff:
+    with _opened(features) as ff:
         ext = ff.identity.get("extractor")
         if not ext:
             return 1.0
@@ -155,39 +166,45 @@ def network_scale(features: Path, names) -> float:
     return max(1.0, float(np.median(scales))) if scales else 1.0
 
 
-def adaptive_reproj_limit(rec, max_error: float, scale: float = 1.0) -> float:
+def adaptive_reproj_limit(rec, max_reproj_error: float, scale: float = 1.0) -> float:
     """The reprojection limit (px) for a second triangulation: ``ADAPTIVE_FACTOR`` x the median
-    reprojection error of the points of ``rec`` (triangulated with ``max_error``), not below
-    ``ADAPTIVE_FLOOR`` x ``scale`` (network pixels -> image pixels) and not above ``max_error``."""
+    reprojection error of the points of ``rec`` (triangulated with ``max_reproj_error``), not
+    below ``ADAPTIVE_FLOOR`` x ``scale`` (network pixels -> image pixels) and not above
+    ``max_reproj_error``."""
     errs = [p.error for p in rec.points3D.values()]
     if not errs:
-        return float(max_error)
-    return float(min(max_error, max(ADAPTIVE_FLOOR * scale, ADAPTIVE_FACTOR * float(np.median(errs)))))
+        return float(max_reproj_error)
+    limit = max(ADAPTIVE_FLOOR * scale, ADAPTIVE_FACTOR * float(np.median(errs)))
+    return float(min(max_reproj_error, limit))
 
 
 def triangulate_adaptive(
-    rec, db_path: Path, images: Path, output: Path, max_error: float, min_angle: float, scale=1.0
+    rec, db_path: Path, images: Path, output: Path, max_reproj_error: float, min_angle: float, scale=1.0
 ):
     """``colmap.triangulate`` with the adaptive second pass (``TriangulationConfig.adaptive_limit``):
-    returns (model, the observation filter of its last pass in px). ``scale``: image pixels per
-    network pixel (``network_scale``); None: one pass at ``max_error``."""
-    tri = triangulate(rec, db_path, images, output, max_error, min_angle)
-    limit = float(max_error) if scale is None else adaptive_reproj_limit(tri, max_error, scale)
-    if limit < max_error:
+    returns (model, the observation filter of its last pass in px). ``max_reproj_error`` and
+    ``min_angle`` are ``TriangulationConfig``'s; ``scale``: image pixels per network pixel
+    (``network_scale``); None: one pass at ``max_reproj_error``."""
+    tri = triangulate(rec, db_path, images, output, max_reproj_error, min_angle)
+    limit = float(max_reproj_error) if scale is None else adaptive_reproj_limit(tri, max_reproj_error, scale)
+    if limit < max_reproj_error:
         shutil.rmtree(output, ignore_errors=True)
         # only the filter is tightened: completing / merging tracks at the user's limit keeps
         # a track whole where one of its views is off (castle-P19: 3.22 observations per point
         # against 3.17 with all three tightened)
-        tri = triangulate(rec, db_path, images, output, max_error, min_angle, limit)
+        tri = triangulate(rec, db_path, images, output, max_reproj_error, min_angle, limit)
     return tri, limit
 
 
-def read_pair_matches(names, features: Path, matches: Path, pairs) -> dict[tuple[str, str], object]:
+def read_pair_matches(
+    names, features: str | Path | FeatureFile, matches: Path, pairs
+) -> dict[tuple[str, str], object]:
     """Validated matches of the pairs among ``names`` (read before anything is written:
-    indices out of range, or matches of other features, are refused here)."""
+    indices out of range, or matches of other features, are refused here). ``features``: a
+    path, or the ``FeatureFile`` the caller has open (so too in the helpers below)."""
     names = set(names)
     out = {}
-    with FeatureFile(features) as ff, MatchFile(matches) as mf:
+    with _opened(features) as ff, MatchFile(matches) as mf:
         counts = {n: feature_counts(ff.read(n)) for n in names if n in ff.entries}
         for a, b in pairs:
             if a in counts and b in counts:
@@ -195,9 +212,11 @@ def read_pair_matches(names, features: Path, matches: Path, pairs) -> dict[tuple
     return out
 
 
-def lift_scene_lines(rec, features: Path, pair_matches: dict, config: LiftConfig | None = None):
+def lift_scene_lines(
+    rec, features: str | Path | FeatureFile, pair_matches: dict, config: LiftConfig | None = None
+):
     """3D line tracks of a model from the cached features and validated line matches."""
-    with FeatureFile(features) as ff:
+    with _opened(features) as ff:
         lines = {im.name: ff.read(im.name).lines for im in rec.images.values() if im.name in ff.entries}
     views, names = views_from_reconstruction(rec, lines)
     idx = {n: i for i, n in enumerate(names)}
@@ -214,12 +233,14 @@ def lift_scene_lines(rec, features: Path, pair_matches: dict, config: LiftConfig
     return tracks, views, names
 
 
-def verify_and_write(rec, db, features: Path, pair_matches: dict, max_error: float = 4.0) -> list[str]:
+def verify_and_write(
+    rec, db, features: str | Path | FeatureFile, pair_matches: dict, max_error: float = 4.0
+) -> list[str]:
     """Keep the point matches consistent with the known poses (Sampson error <= max_error
     px, on undistorted keypoints) and write keypoints, matches and two-view geometries;
     returns the images left without any verified match."""
     by_name = {im.name: im for im in rec.images.values()}
-    with FeatureFile(features) as ff:
+    with _opened(features) as ff:
         kp = {n: ff.read(n).keypoints for n in by_name}
     und = {n: undistort(rec.cameras[by_name[n].camera_id], kp[n]) for n in by_name}
     for name, im in by_name.items():
@@ -262,7 +283,13 @@ def mapping_code_identity() -> dict:
 
 
 def map_inputs(
-    rec, images: Path, features: Path, pair_matches: dict, conf: TriangulationConfig, lift, depth_identity
+    rec,
+    images: Path,
+    features: str | Path | FeatureFile,
+    pair_matches: dict,
+    conf: TriangulationConfig,
+    lift,
+    depth_identity,
 ) -> str:
     """Digest of everything the database, COLMAP, lifting and export stages read: the
     reference model (cameras, poses), the images (COLMAP colours the points from them), the
@@ -288,9 +315,9 @@ def map_inputs(
     )
 
 
-def _feature_digests(rec, features: Path) -> tuple[str, dict[str, str]]:
+def _feature_digests(rec, features: str | Path | FeatureFile) -> tuple[str, dict[str, str]]:
     """(identity digest of the features file, image name -> features digest) of the model's images."""
-    with FeatureFile(features) as ff:
+    with _opened(features) as ff:
         return ff.identity_digest, {im.name: ff.digest(im.name) for im in rec.images.values()}
 
 
@@ -329,7 +356,7 @@ def _reusable_map(output: Path, inputs: str) -> dict | None:
 def write_map_identity(
     output: Path,
     rec,
-    features: Path,
+    features: str | Path | FeatureFile,
     lines_identity: dict | None,
     inputs: str | None = None,
     outputs: dict[str, Path] | None = None,
@@ -421,99 +448,99 @@ def triangulate_scene(
             feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
     else:
         feats = Path(features)
-    with FeatureFile(feats) as ff:
+    with FeatureFile(feats) as ff:  # opened once, read by every step below
         unreadable = sorted(set(names) - set(ff.entries))
         if features is not None:  # given by the caller: made from these images?
             extract.check_features_match_images(ff.entries, images, names, feats)
-    if unreadable:
-        raise ValueError(
-            f"{len(unreadable)} image(s) of the model could not be read: {unreadable[:5]}. "
-            "Fix or remove them (see the warnings above)."
-        )
-    by_name = {im.name: im for im in rec.images.values()}
-    if matches is None:
-        poses = {im.name: pose_matrix(im) for im in rec.images.values()}
-        pairs = pose_pairs(poses, num_neighbors=conf.num_neighbors, max_angle=conf.max_angle)
-        match_config = match_config or match.MatchConfig()
-        if conf.guided and match_config.epipolar_threshold is None:
-            match_config = replace(match_config, epipolar_threshold=conf.max_error)
-        with stage("map matching", len(pairs)):
-            matches = match.run(
-                feats,
-                pairs,
-                output / "matches.h5",
-                match_config,
-                overwrite=overwrite,
-                fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
+        if unreadable:
+            raise ValueError(
+                f"{len(unreadable)} image(s) of the model could not be read: {unreadable[:5]}. "
+                "Fix or remove them (see the warnings above)."
             )
-    else:
-        from ..io import match_entries
+        by_name = {im.name: im for im in rec.images.values()}
+        if matches is None:
+            poses = {im.name: pose_matrix(im) for im in rec.images.values()}
+            pairs = pose_pairs(poses, num_neighbors=conf.num_neighbors, max_angle=conf.max_angle)
+            match_config = match_config or match.MatchConfig()
+            if conf.guided and match_config.epipolar_threshold is None:
+                match_config = replace(match_config, epipolar_threshold=conf.max_error)
+            with stage("map matching", len(pairs)):
+                matches = match.run(
+                    feats,
+                    pairs,
+                    output / "matches.h5",
+                    match_config,
+                    overwrite=overwrite,
+                    fundamentals=lambda a, b: fundamental_from_poses(rec, by_name[a], by_name[b]),
+                )
+        else:
+            from ..io import match_entries
 
-        matches = Path(matches)
-        with MatchFile(matches) as mf:
-            pairs = sorted(p for p in match_entries(mf.h5) if p[0] in by_name and p[1] in by_name)
-        if not pairs:
-            raise ValueError(f"{matches} holds no pair of the reference model's images.")
-    write_pairs(output / "pairs.txt", pairs)
-    t = time.perf_counter()
-    pair_matches = read_pair_matches(by_name, feats, matches, pairs)  # validated before any write
-    lift = (lift_config or LiftConfig()) if conf.lines else None
-    inputs = None
-    if depth is None or depth_identity is not None:
-        inputs = map_inputs(rec, images, feats, pair_matches, conf, lift, depth_identity)
-        record = None if overwrite else _reusable_map(output, inputs)
-        if record is not None:
-            logger.info(
-                "Map in %s: built from the same inputs; reusing it (--overwrite rebuilds it).", output
+            matches = Path(matches)
+            with MatchFile(matches) as mf:
+                pairs = sorted(p for p in match_entries(mf.h5) if p[0] in by_name and p[1] in by_name)
+            if not pairs:
+                raise ValueError(f"{matches} holds no pair of the reference model's images.")
+        write_pairs(output / "pairs.txt", pairs)
+        t = time.perf_counter()
+        pair_matches = read_pair_matches(by_name, ff, matches, pairs)  # validated before any write
+        lift = (lift_config or LiftConfig()) if conf.lines else None
+        inputs = None
+        if depth is None or depth_identity is not None:
+            inputs = map_inputs(rec, images, ff, pair_matches, conf, lift, depth_identity)
+            record = None if overwrite else _reusable_map(output, inputs)
+            if record is not None:
+                logger.info(
+                    "Map in %s: built from the same inputs; reusing it (--overwrite rebuilds it).", output
+                )
+                return _load_result(output, record, ff, matches, pairs)
+        (output / "map.json").unlink(missing_ok=True)  # the map is inconsistent until rewritten
+        db_path = output / "database.db"
+        db = create_database(db_path, rec)
+        try:
+            unmatched = verify_and_write(rec, db, ff, pair_matches, conf.max_error)
+        finally:
+            db.close()
+        record_stage("verify + database", time.perf_counter() - t, len(pairs))
+        if unmatched:
+            logger.warning("%d image(s) have no verified matches: %s", len(unmatched), unmatched[:5])
+        tmp = output / "model.partial"
+        shutil.rmtree(tmp, ignore_errors=True)
+        with stage("COLMAP triangulation", len(names)):
+            scale = network_scale(ff, names) if conf.adaptive_limit else None
+            tri, limit = triangulate_adaptive(
+                rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle, scale
             )
-            return _load_result(output, record, feats, matches, pairs)
-    (output / "map.json").unlink(missing_ok=True)  # the map is inconsistent until rewritten
-    db_path = output / "database.db"
-    db = create_database(db_path, rec)
-    try:
-        unmatched = verify_and_write(rec, db, feats, pair_matches, conf.max_error)
-    finally:
-        db.close()
-    record_stage("verify + database", time.perf_counter() - t, len(pairs))
-    if unmatched:
-        logger.warning("%d image(s) have no verified matches: %s", len(unmatched), unmatched[:5])
-    tmp = output / "model.partial"
-    shutil.rmtree(tmp, ignore_errors=True)
-    with stage("COLMAP triangulation", len(names)):
-        scale = network_scale(feats, names) if conf.adaptive_limit else None
-        tri, limit = triangulate_adaptive(
-            rec, db_path, images, tmp, conf.max_reproj_error, conf.min_angle, scale
+            logger.info("Reprojection limit %.2f px (--max-reproj-error %.2f)", limit, conf.max_reproj_error)
+        if depth is not None:
+            stats = correct_points_with_depth(tri, depth)
+            logger.info("Depth correction: %s", stats)
+            tri.write(str(tmp))  # pycolmap wrote the binary model before the correction
+        tri.write_text(str(tmp))
+        final = output / "model"
+        shutil.rmtree(final, ignore_errors=True)
+        tmp.rename(final)
+        result = TriangulationResult(tri, final, feats, matches, pairs, unmatched, reproj_limit=limit)
+        lines_identity = None
+        for stale in _LINE_FILES:
+            (output / stale).unlink(missing_ok=True)
+        tracks, views, vnames = [], [], []
+        if lift is not None:
+            with stage("line lifting", len(names)):
+                tracks, views, vnames = lift_scene_lines(tri, ff, pair_matches, lift)
+            result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
+            lines_identity = {"stage": "lines", "model": model_digest(tri), "lift": asdict(lift)}
+        with stage("export", len(names)):
+            result.outputs = export_map(
+                tri, tracks, views, vnames, output, lines_identity, images if conf.lines else None
+            )
+        result.outputs["map"] = write_map_identity(
+            output, tri, ff, lines_identity, inputs, result.outputs, unmatched, limit
         )
-        logger.info("Reprojection limit %.2f px (--max-reproj-error %.2f)", limit, conf.max_reproj_error)
-    if depth is not None:
-        stats = correct_points_with_depth(tri, depth)
-        logger.info("Depth correction: %s", stats)
-        tri.write(str(tmp))  # pycolmap wrote the binary model before the correction
-    tri.write_text(str(tmp))
-    final = output / "model"
-    shutil.rmtree(final, ignore_errors=True)
-    tmp.rename(final)
-    result = TriangulationResult(tri, final, feats, matches, pairs, unmatched, reproj_limit=limit)
-    lines_identity = None
-    for stale in _LINE_FILES:
-        (output / stale).unlink(missing_ok=True)
-    tracks, views, vnames = [], [], []
-    if lift is not None:
-        with stage("line lifting", len(names)):
-            tracks, views, vnames = lift_scene_lines(tri, feats, pair_matches, lift)
-        result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
-        lines_identity = {"stage": "lines", "model": model_digest(tri), "lift": asdict(lift)}
-    with stage("export", len(names)):
-        result.outputs = export_map(
-            tri, tracks, views, vnames, output, lines_identity, images if conf.lines else None
-        )
-    result.outputs["map"] = write_map_identity(
-        output, tri, feats, lines_identity, inputs, result.outputs, unmatched, limit
-    )
-    return result
+        return result
 
 
-def _load_result(output: Path, record: dict, feats: Path, matches: Path, pairs) -> TriangulationResult:
+def _load_result(output: Path, record: dict, ff: FeatureFile, matches: Path, pairs) -> TriangulationResult:
     """The result of an earlier run whose inputs and files are unchanged (``_reusable_map``)."""
     from ..runtime import import_pycolmap
 
@@ -525,7 +552,7 @@ def _load_result(output: Path, record: dict, feats: Path, matches: Path, pairs) 
     result = TriangulationResult(
         tri,
         output / "model",
-        feats,
+        ff.path,
         matches,
         pairs,
         list(record.get("unmatched", [])),
@@ -537,8 +564,7 @@ def _load_result(output: Path, record: dict, feats: Path, matches: Path, pairs) 
         )
     if record.get("lines") is not None:
         tracks, tnames, _ = read_tracks(output / "lines.h5")
-        with FeatureFile(feats) as ff:
-            lines = {n: ff.read(n).lines for n in tnames}
+        lines = {n: ff.read(n).lines for n in tnames}
         views, names = views_from_reconstruction(tri, lines)
         if names != tnames:  # the files were checked by content, so only a plloc bug gets here
             raise ValueError(f"{output}/lines.h5 does not index the model's images; rerun with --overwrite.")

@@ -1,0 +1,1 @@
+"""Model-development diagnostics and calibrations (python -m pipelines.dev.NAME from the repository root)."""
