@@ -3,7 +3,7 @@ within its time_budget_min into $PLLOC_DEVICE_OUT (a file, not stdin: the loader
 spawned and re-import it).
 
     PLLOC_DEVICE_OUT=DIR [PLLOC_DATA=.device_stage/data] \\
-        [PLLOC_DEVICE_OVERRIDES='{"device": "cpu", ...}'] python pipelines/train/device_train.py
+        [PLLOC_DEVICE_OVERRIDES='{"device": "cpu", ...}'] python -m pipelines.train.device_train
 
 PLLOC_DATA: the data folder the config's ``${PLLOC_DATA}`` paths are read from (on a lent machine
 the copy made by ``device_train.sh stage``: the data folder does not travel there).

@@ -50,9 +50,9 @@ run)
     mkdir -p "$out/upal_gpu"
     for f in last.pt log.csv eval.csv; do [ ! -e "$RESUME/$f" ] || cp "$RESUME/$f" "$out/upal_gpu/"; done
   fi
-  export TQDM_MININTERVAL=5 PYTHONUNBUFFERED=1 PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" \
-    PLLOC_DEVICE_OUT="$out/upal_gpu"
-  python pipelines/train/device_train.py 2>&1 | tee "$out/train.log"
+  export TQDM_MININTERVAL=5 PYTHONUNBUFFERED=1 PLLOC_DEVICE_OUT="$out/upal_gpu"
+  # (as a module from the repository root: plloc is imported from this checkout, installed or not)
+  python -m pipelines.train.device_train 2>&1 | tee "$out/train.log"
   ;;
 *)
   echo "usage: bash pipelines/train/device_train.sh stage|run" >&2
