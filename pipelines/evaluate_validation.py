@@ -30,8 +30,8 @@ whose whole network was retrained changes the lines too.
 ``tests/test_mapping.py``): known-pose triangulation with the model at 1024 keypoints, its 3D
 points, line tracks of 3+ views, and the share of points within 1 / 2 cm of the scan (the
 test's bar: 95 % at 2 cm); not for the ALIKED-n16 reference, which has no distance field. A
-placement that makes two views agree is not always one on the true point (model card,
-stage 14); this checks the latter.
+placement that makes two views agree is not always one on the true point (docs/experiments.md,
+``cpu_v25``); this checks the latter.
 """
 
 from __future__ import annotations

@@ -60,7 +60,7 @@ def configure_numba_cache() -> Path:
 def configure_threads() -> None:
     """OpenMP threads that wait (between parallel regions) sleep instead of spinning
     (``OMP_WAIT_POLICY=PASSIVE`` unless the user set it): when another process shares the
-    cores, spinning threads slowed plloc's extraction 2x against OpenCV's 1.4x (README,
+    cores, spinning threads slowed plloc's extraction 2x against OpenCV's 1.4x (docs/benchmarks.md,
     *Extraction*). Takes effect only when set before torch loads its OpenMP runtime."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -118,7 +118,7 @@ def reexec_with_hugepages() -> None:
     """Restart the current command with glibc's malloc backing large blocks with huge
     pages (``GLIBC_TUNABLES=glibc.malloc.hugetlb=1``), once, when available. The network's
     full-resolution buffers are allocated anew for every image; with 4 KiB pages the page
-    faults cost up to a third of the forward pass (README, *Extraction*). The setting is
+    faults cost up to a third of the forward pass (docs/benchmarks.md, *Extraction*). The setting is
     read by the dynamic loader, so it needs a new process; ``PLLOC_HUGEPAGES=0`` opts out."""
     if os.environ.get("PLLOC_HUGEPAGES", "1") == "0" or "glibc.malloc.hugetlb" in os.environ.get(
         "GLIBC_TUNABLES", ""
@@ -170,7 +170,7 @@ class HeapTrimmer:
     allocations that stay) fragments glibc's heap, and the freed space between the small
     blocks is never returned: the resident size of ``plloc extract`` grew about 3.5 MB per
     640 x 480 image (4.9 GB of huge pages after the 2000 frames of the Stairs-size run) and
-    stays flat with a trim every 16 images, at no measurable cost in time (README, *Scale*)."""
+    stays flat with a trim every 16 images, at no measurable cost in time (docs/benchmarks.md, *Scale*)."""
 
     def __init__(self, every: int):
         self.every, self.calls, self.trim = max(1, int(every)), 0, _malloc_trim()

@@ -10,7 +10,7 @@ focal 1.2 x the long side, as COLMAP guesses) against both maps, and castle-P19 
 resized to 640 x 480 against the room. Every query is localized with the rejection
 turned off; the table gives, per group, the inlier counts and ratios (quantiles), and how
 many of each group ``LocalizationConfig``'s defaults keep. This is how the defaults
-``min_inliers`` and ``min_inlier_ratio`` were set (README, *Localization*).
+``min_inliers`` and ``min_inlier_ratio`` were set (docs/benchmarks.md).
 """
 
 from __future__ import annotations

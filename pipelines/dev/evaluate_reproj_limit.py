@@ -12,8 +12,8 @@ rotation by about DEG degrees about a random axis and moves each camera centre b
 millimetres (Gaussian rotation vector and offset with an expected norm of about DEG / MM,
 seeded). "L px" rows tighten all of COLMAP's limits (completion, merging, filter) to L; the
 adaptive row is the default pipeline. Prints, per noise level and setting, the means over the
-seeds of the points, the accuracy at 1 / 2 cm and the completeness at 2 / 5 cm (README,
-*Known-pose mapping*).
+seeds of the points, the accuracy at 1 / 2 cm and the completeness at 2 / 5 cm (docs/benchmarks.md,
+*The adaptive observation filter*).
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ changes; each image gives ``--warps`` pairs. For each DKD NMS radius (which is a
 soft-argmax window) the model's mutual-NN matches give the mean matching accuracy at 3 px
 and the homography AUC at 1/3/5 px (PoseLib LO-RANSAC, corner error; the protocol of
 ``evaluate_features.py``), next to ALIKED-n16 at its own defaults on the same pairs. This
-is how the embedded model's default NMS radius was checked (README); the real homography
+is how the embedded model's default NMS radius was checked (docs/benchmarks.md); the real homography
 pairs stay for ``evaluate_features.py``.
 """
 
@@ -36,7 +36,7 @@ def make_pairs(conf: TrainConfig, warps: int, size: int, seed: int = 7) -> list[
     if not hold:
         raise SystemExit(f"The config's holdout {conf.holdout} selects no image.")
     rng = np.random.default_rng(seed)
-    # "source": the image-shaped patches of the figures quoted in the model card (an anisotropic
+    # "source": the image-shaped patches of the figures quoted in docs/experiments.md (an anisotropic
     # but exact homography onto the square crop)
     params = HomographyParams(
         patch_ratio=0.8, scale_std=0.15, max_rotation=0.5, perspective=0.25, aspect="source"
