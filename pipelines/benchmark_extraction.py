@@ -1,10 +1,11 @@
 """Extraction benchmark: plloc against OpenCV SIFT + LSD (and the official UPAL release), one run.
 
-    python -m pipelines.benchmark_extraction [--repeats 7] [--weights W] [--upal-python PATH]
+    python -m pipelines.benchmark_extraction [--repeats 7] [--weights upal fast] [--upal-python PATH]
         [--load] [--sizes 800x800 1536x1024 640x427]
 
-On fountain-P11 image 0 resized to each size (INTER_AREA): plloc's full extraction
-(embedded model, 2048 keypoints: network, DKD, DF-mode lines, SDDH descriptors) with its
+On fountain-P11 image 0 resized to each size (INTER_AREA): plloc's full extraction with each
+of ``--weights`` (default: the two embedded models, upal and fast), interleaved with OpenCV in
+every repeat (2048 keypoints: network, DKD, DF-mode lines, SDDH descriptors) with its
 per-stage milliseconds (``Extractor.extract(timings=...)``), OpenCV SIFT (2048 features) +
 OpenCV LSD on the same image, and their ratio; lines alone (plloc's DF mode on the learned
 DF, classical mode, OpenCV LSD) at 800 px; the network in fp32 and bf16; the peak memory of
@@ -75,6 +76,43 @@ def plloc_rows(model, sizes, repeats: int) -> dict:
     return rows
 
 
+def interleaved_rows(models: dict, sizes, repeats: int) -> dict:
+    """{(model name, size): row}: each repeat times every model and then OpenCV on the same
+    image, one after another, so a change in the machine's load reaches all of them alike;
+    medians of ``repeats`` after one warm-up of each."""
+    rows = {}
+    for w, h in sizes:
+        img = load_image((w, h))
+        cv = opencv_fn(img)
+        cv()
+        for m in models.values():
+            m.extract(img)
+        times = {name: [] for name in models}
+        stages = {name: {} for name in models}
+        t_cv = []
+        for _ in range(repeats):
+            for name, m in models.items():
+                d: dict = {}
+                t = time.perf_counter()
+                m.extract(img, timings=d)
+                times[name].append((time.perf_counter() - t) * 1e3)
+                for k, v in d.items():
+                    stages[name].setdefault(k, []).append(v)
+            t = time.perf_counter()
+            cv()
+            t_cv.append((time.perf_counter() - t) * 1e3)
+        for name, m in models.items():
+            f = m.extract(img)
+            rows[(name, f"{w}x{h}")] = {
+                "plloc_ms": statistics.median(times[name]),
+                "opencv_ms": statistics.median(t_cv),
+                "stages": {k: statistics.median(v) for k, v in stages[name].items()},
+                "keypoints": len(f.keypoints),
+                "lines": len(f.lines),
+            }
+    return rows
+
+
 def peak_memory(size: str, weights) -> float:
     """Max RSS (MB) of a fresh process that extracts one image of ``size``."""
     code = (
@@ -118,7 +156,11 @@ def main() -> None:
     plloc.runtime.reexec_with_hugepages()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--weights", default=None, help="default: the embedded model")
+    ap.add_argument(
+        "--weights", nargs="+", default=["upal", "fast"],
+        help="models timed side by side (embedded names or checkpoint files); the first one is the "
+        "model of the lines-alone, network-alone and memory rows",
+    )  # fmt: skip
     ap.add_argument("--sizes", nargs="+", default=["800x800", "1536x1024", "640x427"])
     ap.add_argument("--upal-python", default=None, help="python of a venv with upal + points-lsd")
     ap.add_argument("--load", action="store_true", help="also under one competing CPU-bound process")
@@ -131,26 +173,27 @@ def main() -> None:
     from plloc.models.upal import UPAL
 
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
-    model = load_model(args.weights, max_keypoints=2048)
-    rows = plloc_rows(model, sizes, args.repeats)
+    models = {str(w): load_model(w, max_keypoints=2048) for w in args.weights}
+    model = next(iter(models.values()))
+    rows = interleaved_rows(models, sizes, args.repeats)
     upal = upal_rows(args.upal_python, sizes, max(3, args.repeats // 2)) if args.upal_python else {}
 
     print(f"\nplloc extraction benchmark: fountain-P11 image 0, {torch.get_num_threads()} threads, "
-          f"bf16={model.use_bf16}, medians of {args.repeats}\n")  # fmt: skip
-    head = f"| {'image':<10} | {'plloc ms':>9} | {'SIFT-2048 + LSD ms':>18} | {'ratio':>6} |"
+          f"bf16={model.use_bf16}, interleaved medians of {args.repeats}\n")  # fmt: skip
+    head = f"| {'model':<8} | {'image':<10} | {'plloc ms':>9} | {'SIFT-2048 + LSD ms':>18} | {'ratio':>6} |"
     if upal:
         head += f" {'official UPAL ms':>16} | {'UPAL / plloc':>12} |"
     print(head)
-    for key, r in rows.items():
+    for (name, key), r in rows.items():
         ratio = r["plloc_ms"] / r["opencv_ms"]
-        line = f"| {key:<10} | {r['plloc_ms']:9.0f} | {r['opencv_ms']:18.0f} | {ratio:6.2f} |"
+        line = f"| {name:<8} | {key:<10} | {r['plloc_ms']:9.0f} | {r['opencv_ms']:18.0f} | {ratio:6.2f} |"
         if upal and key in upal:
             line += f" {upal[key]:16.0f} | {upal[key] / r['plloc_ms']:12.2f} |"
         print(line)
-    print("\nper stage (ms): " + ", ".join(rows))
+    print("\nper stage (ms): " + ", ".join(f"{n} {k}" for n, k in rows))
     stage_names = list(next(iter(rows.values()))["stages"])
     for s in stage_names:
-        print(f"  {s:<12}" + "".join(f"{r['stages'][s]:>10.1f}" for r in rows.values()))
+        print(f"  {s:<12}" + "".join(f"{r['stages'].get(s, 0.0):>14.1f}" for r in rows.values()))
     print("  keypoints / lines: " + ", ".join(f"{r['keypoints']} / {r['lines']}" for r in rows.values()))
 
     # lines alone at 800 px, and the network alone
@@ -197,13 +240,16 @@ def main() -> None:
         f"(the head alone needs >= {2 * macs / peak / 1e6:.0f} ms at that peak)"
     )
     big = max(args.sizes, key=lambda s: np.prod([int(v) for v in s.split("x")]))
-    print(f"peak memory of one extraction at {big} (fresh process): {peak_memory(big, args.weights):.0f} MB")
+    for w in args.weights:
+        mb = peak_memory(big, w)
+        print(f"peak memory of one extraction at {big} with {w} (fresh process): {mb:.0f} MB")
 
     if args.load:
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         try:
             time.sleep(1.0)
             loaded = plloc_rows(model, sizes[:1], args.repeats)
+            rows = {k: r for (_, k), r in list(rows.items())[:1]}
         finally:
             hog.kill()
         key = next(iter(loaded))
