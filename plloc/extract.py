@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from .extractor import Extractor
 from .image import IMAGE_EXTENSIONS, read_image
-from .io import feature_entries, file_sha256, stage_file, write_features
+from .io import feature_entries, file_sha256, stage_file, storable_name, write_features
 from .runtime import HeapTrimmer
 
 logger = logging.getLogger(__name__)
@@ -139,7 +139,7 @@ def run(
             except (FileNotFoundError, ValueError) as e:
                 logger.warning("Skipping %s: %s", name, e)
                 failed.append(name)
-                if name in h5:  # stale features of an image that no longer reads
+                if storable_name(name) and name in h5:  # stale features of an image that no longer reads
                     del h5[name]
                 continue
             with warnings.catch_warnings(record=True) as caught:  # said with the image's name

@@ -8,6 +8,7 @@ Colour arrays are RGB; RGBA drops alpha. Anything else raises ``ValueError``.
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import cv2
@@ -26,7 +27,22 @@ def read_image(path: str | Path) -> np.ndarray:
         raise ValueError(f"{path} is a folder; give an image file (commands that take folders say so).")
     if not path.is_file():
         raise FileNotFoundError(f"Image not found: {path}. Check the path.")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:  # bytes that are not UTF-8 (os.fsdecode's surrogates)
+        # feature files key images by name in UTF-8 (HDF5): such a name cannot be stored
+        raise ValueError(
+            f"Image {repr(os.fsencode(path))[2:-1]} has a file name that is not UTF-8 (archives from Windows "
+            "often hold such names): rename it, e.g. `convmv -f cp1252 -t utf-8 --notest FILE`."
+        ) from None
+    # bytes + imdecode, never cv2.imread(path): OpenCV crashes on some names (bytes that are
+    # not UTF-8, e.g. from a Windows archive) and cannot open others (non-ASCII on Windows)
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError as e:
+        raise ValueError(f"Cannot read image {path}: {e.strerror or e}; check its permissions.") from None
+    check_image_header(data, path)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise ValueError(
             f"Cannot decode image {path}: the file is empty, truncated or not an image "
@@ -40,6 +56,47 @@ def read_image(path: str | Path) -> np.ndarray:
         if img.shape[2] in (3, 4):
             img = cv2.cvtColor(img, code)
     return img
+
+
+# The largest image decoded (pixels): 200 MP holds any phone, DSLR or medium-format photo;
+# its decoded 8-bit RGB alone is 600 MB (and the float copy the network's resize starts from
+# 2.4 GB), so larger files are refused before anything is allocated.
+MAX_IMAGE_PIXELS = 200_000_000
+
+
+def image_header_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) read from a PNG or JPEG header without decoding; None for other
+    formats or a header that cannot be parsed."""
+    b = data[:1 << 16].tobytes()
+    if b[:8] == b"\x89PNG\r\n\x1a\n" and len(b) >= 24:
+        return int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big")
+    if b[:2] != b"\xff\xd8":
+        return None
+    k = 2
+    while k + 9 < len(b):
+        if b[k] != 0xFF:
+            return None
+        marker = b[k + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            k += 2
+            continue
+        length = int.from_bytes(b[k + 2 : k + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+            return int.from_bytes(b[k + 7 : k + 9], "big"), int.from_bytes(b[k + 5 : k + 7], "big")
+        k += 2 + length
+    return None
+
+
+def check_image_header(data: np.ndarray, path: Path) -> None:
+    """Refuse, before decoding, an image larger than ``MAX_IMAGE_PIXELS``."""
+    size = image_header_size(data)
+    if size is not None and size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise ValueError(
+            f"Image {path} is {size[0]} x {size[1]} px ({size[0] * size[1] / 1e6:.0f} MP): larger than the "
+            f"{MAX_IMAGE_PIXELS // 1_000_000} MP plloc decodes (its pixels alone would take "
+            f"{3 * size[0] * size[1] / 1e9:.1f} GB). Downscale the file first (e.g. to 4096 px on its "
+            "long side)."
+        )
 
 
 def _is_truncated(path: Path) -> bool:

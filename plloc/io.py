@@ -362,6 +362,16 @@ def _group(h5: h5py.File, name: str) -> h5py.Group:
         names = list_images(h5)
         hint = f" It holds {len(names)} images, e.g. {names[:3]}." if names else " It holds no image."
         if not names:
+def storable_name(name: str) -> bool:
+    """Whether an image name can key an HDF5 group (UTF-8: a file name of bytes that are
+    not UTF-8 cannot; ``plloc.image.read_image`` refuses such files)."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
             hint = f"{hint} {hloc_layout_hint(h5)}".rstrip()
         raise KeyError(f"No features for image '{name}' in {h5.filename}.{hint}")
     if not _is_features_group(obj):

@@ -27,7 +27,11 @@ from .colmap import pose_matrix
 
 def read_depth_png(path: str | Path, scale: float = 1000.0, invalid: int = 65535) -> np.ndarray | None:
     """A 16-bit depth PNG in millimetres (7-Scenes) as H x W metres, 0 where invalid."""
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:  # bytes + imdecode: cv2.imread crashes on some file names (plloc.image)
+        data = np.fromfile(path, np.uint8)
+    except OSError:
+        return None
+    d = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if d is None:
         return None
     if d.dtype != np.uint16 or d.ndim != 2:
