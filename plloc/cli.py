@@ -798,3 +798,74 @@ if __name__ == "__main__":
             stream.reconfigure(errors="backslashreplace")
     import numpy as np
 
+# Per command: the flags that name its inputs, and the names it writes inside an output folder
+# (an input there would be replaced). One rule for all: ``io.refuse_outputs_in_inputs``.
+_INPUTS = {
+    "extract": ("image_dir", "weights"),
+    "lines": ("image",),
+    "pairs": ("image_dir", "model", "features"),
+    "match": ("features", "pairs"),
+    "show": ("image_dir", "features", "matches", "homography"),
+    "triangulate": ("images", "reference", "image_list", "features", "matches", "weights", "root"),
+    "reconstruct": ("images", "weights"),
+    "localize": ("map", "queries", "intrinsics", "retrieval", "depth", "reference", "weights", "root"),
+    "convert": ("input", "features", "lines", "line_matches", "pairs"),
+    "demo": ("weights",),
+    "train": ("config",),
+    "export": ("checkpoint",),
+}
+_MAP_FILES = ("model", "model.partial", "database.db", "map.json", "pairs.txt", "features.h5", "matches.h5")
+_WRITTEN = {
+    "triangulate": _MAP_FILES + ("lines.h5", "lines.obj", "lines.ply"),
+    "reconstruct": _MAP_FILES + ("sfm.partial", "lines.h5", "lines.obj", "lines.ply"),
+    "localize": ("map", "reference", "queries.jsonl"),
+    "demo": ("scenes",),
+}
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Refuse a command whose output is (or lies inside) one of its inputs, or whose output
+    folder would rewrite an input (ValueError naming both)."""
+    from .io import refuse_outputs_in_inputs
+
+    out = getattr(args, "out" if args.command == "train" else "output", None)
+    if out is None:
+        return
+    flag = "--out" if args.command == "train" else "-o"
+    outputs = {flag: out}
+    if args.command == "localize" and args.map:  # the files written beside poses.txt
+        for ext in (".status", ".queries.jsonl"):
+            outputs[f"{flag} ({ext})"] = Path(str(out) + ext)
+    positional = {"extract": "image_dir", "lines": "image", "match": "features", "convert": "input",
+                  "train": "config", "export": "checkpoint"}.get(args.command)  # fmt: skip
+    inputs = {
+        name if name == positional else "--" + name.replace("_", "-"): getattr(args, name)
+        for name in _INPUTS.get(args.command, ())
+        if getattr(args, name, None) is not None
+    }
+    written = _WRITTEN.get(args.command, ()) if args.command != "localize" or args.scene else ()
+    refuse_outputs_in_inputs(outputs, inputs, written)
+
+
+def _memory_message(args: argparse.Namespace) -> str:
+    if any(hasattr(args, k) for k in ("resize", "max_side")):
+        return (
+            "out of memory. Extraction needs about 1 GB per megapixel the network sees: lower "
+            "--max-side (or --resize), e.g. --max-side 1024, or free memory (ulimit -v limits it too)."
+        )
+    return "out of memory: free memory or work on fewer / smaller inputs."
+
+
+        check_outputs(args)
+    except MemoryError:
+        print(f"plloc {args.command}: error: {_memory_message(args)}", file=sys.stderr)
+        return 2
+    except np.linalg.LinAlgError as e:  # degenerate numbers reached a solver
+        names = [str(getattr(args, k)) for k in _INPUTS.get(args.command, ()) if getattr(args, k, None)]
+        print(
+            f"plloc {args.command}: error: a linear-algebra step failed ({e}): an input holds degenerate "
+            f"values (NaN, zero or repeated cameras, poses or points). "
+            f"Check {', '.join(names) or 'the inputs'}.",
+            file=sys.stderr,
+        )
+        return 2

@@ -263,6 +263,47 @@ def stage_file(
         if h5 is None and output.exists() and not overwrite:
             with open_h5(output) as old:
                 check_header(old, identity, what, flag)
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether ``path`` is ``folder`` or lies under it (links resolved)."""
+    path, folder = path.resolve(), folder.resolve()
+    return path == folder or folder in path.parents
+
+
+def refuse_outputs_in_inputs(
+    outputs: dict[str, str | Path | None],
+    inputs: dict[str, str | Path | None],
+    written: tuple[str, ...] = (),
+) -> None:
+    """The one rule of every command: an output is never one of its inputs. ValueError when an
+    output (``label -> path``) is an input file or folder, or lies inside an input folder, or
+    when an input lies at a name the command writes inside an output folder (``written``,
+    e.g. ``model`` of a map folder)."""
+    for olabel, out in outputs.items():
+        if out is None:
+            continue
+        out = Path(out)
+        for ilabel, src in inputs.items():
+            if src is None:
+                continue
+            src = Path(src)
+            if src.exists() and same_path(out, src):
+                raise ValueError(
+                    f"The output {out} ({olabel}) is the input {src} ({ilabel}): writing it would replace "
+                    "that input. Give another output path."
+                )
+            if src.is_dir() and _inside(out, src):
+                raise ValueError(
+                    f"The output {out} ({olabel}) lies inside the input folder {src} ({ilabel}): writing "
+                    f"there would change that input. Give an output outside {src}."
+                )
+            for name in written:
+                if src.exists() and _inside(src, out / name):
+                    raise ValueError(
+                        f"The input {src} ({ilabel}) lies at {out / name}, which {olabel} {out} rewrites. "
+                        "Give another output folder, or move the input out of it."
+                    )
+
+
             os.replace(output, partial)
             h5 = h5py.File(partial, "a")
         if h5 is not None:
