@@ -216,7 +216,10 @@ def _read_names(path) -> list[str]:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"Image list not found: {p}.")
-    return [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    from .io import read_text
+
+    lines = read_text(p, "image list").splitlines()
+    return [ln.strip() for ln in lines if ln.strip() and not ln.startswith("#")]
 
 
 def _cmd_triangulate(args: argparse.Namespace) -> int:
@@ -295,7 +298,9 @@ def read_intrinsics(path) -> dict[str, dict]:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"Intrinsics file not found: {p}.")
-    for k, line in enumerate(p.read_text().splitlines(), 1):
+    from .io import read_text
+
+    for k, line in enumerate(read_text(p, "intrinsics file").splitlines(), 1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
@@ -380,11 +385,40 @@ def _cmd_localize(args: argparse.Namespace) -> int:
             )
     lmap = LocalizationMap.load(args.map)
     model = _load_model(args)
+    lmap.check_extractor(model)  # before any query: features of other weights do not match
     res = _localize_resumable(args, model, lmap, {n: qdir / n for n in cams}, cams, retrieval, conf)
+    from .extract import list_image_files
+    from .pose import PoseResult
+
+    try:  # every image of the folder is a query: one without intrinsics fails, it is not dropped
+        found = list_image_files(qdir)
+    except ValueError:  # no image at all: the listed queries fail as not found
+        found = []
+    for n in sorted(set(found) - set(cams)):
+        res[n] = PoseResult(
+            "failed", f"no intrinsics in {args.intrinsics}: add a line '{n} MODEL WIDTH HEIGHT params...'"
+        )
     out = write_results(args.output, res)
+    _print_queries(res)
     ok = sum(r.ok for r in res.values())
-    print(f"{ok}/{len(res)} queries localized; poses in {out}, status in {out}.status")
+    warned = sum(bool(r.ok and r.warning) for r in res.values())
+    extra = f" ({warned} with an intrinsics warning)" if warned else ""
+    print(f"{ok}/{len(res)} queries localized{extra}; poses in {out}, status in {out}.status")
     return 0
+
+
+def _print_queries(res: dict) -> None:
+    """One line per query: name, ok / failed, inliers, reprojection error, reason or warning."""
+    for name in sorted(res):
+        r = res[name]
+        fig = r.intrinsics or {}
+        err = fig.get("median_error")
+        err = f", median error {err:.2f} px" if err is not None and err == err else ""
+        inl = f"{r.num_point_inliers} point + {r.num_line_inliers} line inliers"
+        if r.ok:
+            print(f"  {name}: ok, {inl}{err}" + (f"; WARNING {r.warning}" if r.warning else ""))
+        else:
+            print(f"  {name}: failed ({inl}): {r.reason}")
 
 
 def _localize_resumable(args, model, lmap, queries, cams, retrieval, conf) -> dict:
@@ -393,8 +427,8 @@ def _localize_resumable(args, model, lmap, queries, cams, retrieval, conf) -> di
     content, camera and retrieved images (``QueryJournal``)."""
     from dataclasses import asdict
 
-    from .datasets.localize_7scenes import QueryJournal, localize_journaled, pose_code_identity
     from .io import file_sha256
+    from .journal import QueryJournal, localize_journaled, pose_code_identity
 
     out = Path(args.output)
     context = {
@@ -756,6 +790,65 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Per command: the flags that name its inputs, and the names it writes inside an output folder
+# (an input there would be replaced). One rule for all: ``io.refuse_outputs_in_inputs``.
+_INPUTS = {
+    "extract": ("image_dir", "weights"),
+    "lines": ("image",),
+    "pairs": ("image_dir", "model", "features"),
+    "match": ("features", "pairs"),
+    "show": ("image_dir", "features", "matches", "homography"),
+    "triangulate": ("images", "reference", "image_list", "features", "matches", "weights", "root"),
+    "reconstruct": ("images", "weights"),
+    "localize": ("map", "queries", "intrinsics", "retrieval", "depth", "reference", "weights", "root"),
+    "convert": ("input", "features", "lines", "line_matches", "pairs"),
+    "demo": ("weights",),
+    "train": ("config",),
+    "export": ("checkpoint",),
+    "view": ("map", "root"),
+}
+_MAP_FILES = ("model", "model.partial", "database.db", "map.json", "pairs.txt", "features.h5", "matches.h5")
+_WRITTEN = {
+    "triangulate": _MAP_FILES + ("lines.h5", "lines.obj", "lines.ply"),
+    "reconstruct": _MAP_FILES + ("sfm.partial", "lines.h5", "lines.obj", "lines.ply"),
+    "localize": ("map", "reference", "queries.jsonl"),
+    "demo": ("scenes",),
+}
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Refuse a command whose output is (or lies inside) one of its inputs, or whose output
+    folder would rewrite an input (ValueError naming both)."""
+    from .io import refuse_outputs_in_inputs
+
+    out = getattr(args, "out" if args.command == "train" else "output", None)
+    if out is None:
+        return
+    flag = "--out" if args.command == "train" else "-o"
+    outputs = {flag: out}
+    if args.command == "localize" and args.map:  # the files written beside poses.txt
+        for ext in (".status", ".queries.jsonl"):
+            outputs[f"{flag} ({ext})"] = Path(str(out) + ext)
+    positional = {"extract": "image_dir", "lines": "image", "match": "features", "convert": "input",
+                  "train": "config", "export": "checkpoint", "view": "map"}.get(args.command)  # fmt: skip
+    inputs = {
+        name if name == positional else "--" + name.replace("_", "-"): getattr(args, name)
+        for name in _INPUTS.get(args.command, ())
+        if getattr(args, name, None) is not None
+    }
+    written = _WRITTEN.get(args.command, ()) if args.command != "localize" or args.scene else ()
+    refuse_outputs_in_inputs(outputs, inputs, written)
+
+
+def _memory_message(args: argparse.Namespace) -> str:
+    if any(hasattr(args, k) for k in ("resize", "max_side")):
+        return (
+            "out of memory. Extraction needs about 1 GB per megapixel the network sees: lower "
+            "--max-side (or --resize), e.g. --max-side 1024, or free memory (ulimit -v limits it too)."
+        )
+    return "out of memory: free memory or work on fewer / smaller inputs."
+
+
 def main(argv: list[str] | None = None) -> int:
     if argv is None:  # a command-line run (not a call from Python): tune the process first
         from .runtime import exit_cleanly_on_sigterm, reexec_with_hugepages
@@ -766,8 +859,26 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO, format="[plloc %(levelname)s] %(message)s"
     )
+    for stream in (sys.stdout, sys.stderr):  # a file name that is not UTF-8 prints escaped
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
+    import numpy as np
+
     try:
+        check_outputs(args)
         return args.func(args)
+    except MemoryError:
+        print(f"plloc {args.command}: error: {_memory_message(args)}", file=sys.stderr)
+        return 2
+    except np.linalg.LinAlgError as e:  # degenerate numbers reached a solver
+        names = [str(getattr(args, k)) for k in _INPUTS.get(args.command, ()) if getattr(args, k, None)]
+        print(
+            f"plloc {args.command}: error: a linear-algebra step failed ({e}): an input holds degenerate "
+            f"values (NaN, zero or repeated cameras, poses or points). "
+            f"Check {', '.join(names) or 'the inputs'}.",
+            file=sys.stderr,
+        )
+        return 2
     except OSError as e:  # a missing path, permissions, full disk, ... : one line, not a traceback
         if not e.errno:  # plloc's own FileNotFoundError / ConnectionError: its message names the fix
             print(f"plloc {args.command}: error: {e}", file=sys.stderr)
@@ -793,79 +904,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-    for stream in (sys.stdout, sys.stderr):  # a file name that is not UTF-8 prints escaped
-        if hasattr(stream, "reconfigure"):
-            stream.reconfigure(errors="backslashreplace")
-    import numpy as np
-
-# Per command: the flags that name its inputs, and the names it writes inside an output folder
-# (an input there would be replaced). One rule for all: ``io.refuse_outputs_in_inputs``.
-_INPUTS = {
-    "extract": ("image_dir", "weights"),
-    "lines": ("image",),
-    "pairs": ("image_dir", "model", "features"),
-    "match": ("features", "pairs"),
-    "show": ("image_dir", "features", "matches", "homography"),
-    "triangulate": ("images", "reference", "image_list", "features", "matches", "weights", "root"),
-    "reconstruct": ("images", "weights"),
-    "localize": ("map", "queries", "intrinsics", "retrieval", "depth", "reference", "weights", "root"),
-    "convert": ("input", "features", "lines", "line_matches", "pairs"),
-    "demo": ("weights",),
-    "train": ("config",),
-    "export": ("checkpoint",),
-}
-_MAP_FILES = ("model", "model.partial", "database.db", "map.json", "pairs.txt", "features.h5", "matches.h5")
-_WRITTEN = {
-    "triangulate": _MAP_FILES + ("lines.h5", "lines.obj", "lines.ply"),
-    "reconstruct": _MAP_FILES + ("sfm.partial", "lines.h5", "lines.obj", "lines.ply"),
-    "localize": ("map", "reference", "queries.jsonl"),
-    "demo": ("scenes",),
-}
-
-
-def check_outputs(args: argparse.Namespace) -> None:
-    """Refuse a command whose output is (or lies inside) one of its inputs, or whose output
-    folder would rewrite an input (ValueError naming both)."""
-    from .io import refuse_outputs_in_inputs
-
-    out = getattr(args, "out" if args.command == "train" else "output", None)
-    if out is None:
-        return
-    flag = "--out" if args.command == "train" else "-o"
-    outputs = {flag: out}
-    if args.command == "localize" and args.map:  # the files written beside poses.txt
-        for ext in (".status", ".queries.jsonl"):
-            outputs[f"{flag} ({ext})"] = Path(str(out) + ext)
-    positional = {"extract": "image_dir", "lines": "image", "match": "features", "convert": "input",
-                  "train": "config", "export": "checkpoint"}.get(args.command)  # fmt: skip
-    inputs = {
-        name if name == positional else "--" + name.replace("_", "-"): getattr(args, name)
-        for name in _INPUTS.get(args.command, ())
-        if getattr(args, name, None) is not None
-    }
-    written = _WRITTEN.get(args.command, ()) if args.command != "localize" or args.scene else ()
-    refuse_outputs_in_inputs(outputs, inputs, written)
-
-
-def _memory_message(args: argparse.Namespace) -> str:
-    if any(hasattr(args, k) for k in ("resize", "max_side")):
-        return (
-            "out of memory. Extraction needs about 1 GB per megapixel the network sees: lower "
-            "--max-side (or --resize), e.g. --max-side 1024, or free memory (ulimit -v limits it too)."
-        )
-    return "out of memory: free memory or work on fewer / smaller inputs."
-
-
-        check_outputs(args)
-    except MemoryError:
-        print(f"plloc {args.command}: error: {_memory_message(args)}", file=sys.stderr)
-        return 2
-    except np.linalg.LinAlgError as e:  # degenerate numbers reached a solver
-        names = [str(getattr(args, k)) for k in _INPUTS.get(args.command, ()) if getattr(args, k, None)]
-        print(
-            f"plloc {args.command}: error: a linear-algebra step failed ({e}): an input holds degenerate "
-            f"values (NaN, zero or repeated cameras, poses or points). "
-            f"Check {', '.join(names) or 'the inputs'}.",
-            file=sys.stderr,
-        )
-        return 2

@@ -95,6 +95,26 @@ def check_range(value, name: str, low=None, high=None, allow_none: bool = False)
         raise ValueError(f"{name} must be {bounds}{' (or None)' if allow_none else ''}, got {value!r}.")
 
 
+# The network's working resolution. Default: images up to 1600 px on their long side are seen at
+# full size, larger ones (phones, DSLRs) resized to 1600 px (the peers resize to 1024-1600 px):
+# a 4032 x 3024 photo then extracts within the 3 GB of the README's bar. 8192 px is the most
+# any option may ask for (the dense maps of 8192 x 6144 px alone take tens of GB).
+DEFAULT_MAX_SIDE = 1600
+MAX_WORKING_SIDE = 8192
+
+
+def check_working_side(value, name: str, allow_none: bool = False) -> None:
+    """Refuse a working size (``resize`` / ``max_side``) no machine can run, before any
+    allocation, naming its flag."""
+    check_range(value, name, 8, allow_none=allow_none)
+    if value is not None and value > MAX_WORKING_SIDE:
+        raise ValueError(
+            f"{name} {value} (--{name.replace('_', '-')}) is more than the {MAX_WORKING_SIDE} px plloc "
+            f"allows: the network's maps at that size would not fit in memory. Use at most "
+            f"{MAX_WORKING_SIDE} (default: {DEFAULT_MAX_SIDE} px on the long side)."
+        )
+
+
 def _base_type(tp):
     """int for ``int | None`` etc.; None when the type is not a scalar flag type."""
     if isinstance(tp, types.UnionType) or typing.get_origin(tp) is typing.Union:

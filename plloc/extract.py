@@ -109,7 +109,7 @@ def run(
         from .shards import merge_shards
 
         merge_shards(h5, output, identity)  # what the workers of a killed run finished
-        stored = feature_entries(h5)
+        stored = feature_entries(h5, verify=True)  # changed / corrupt groups are redone
         sha = {n: file_sha256(image_dir / n) for n in names}
         changed = [n for n in names if n in stored and stored[n]["image_sha256"] != sha[n]]
         if changed:

@@ -26,7 +26,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import check_choice, check_range, check_types, config_from_dict, option
+from .config import (
+    DEFAULT_MAX_SIDE,
+    check_choice,
+    check_range,
+    check_types,
+    check_working_side,
+    config_from_dict,
+    option,
+)
 from .image import resize_max_side, rgb_to_grey, to_float_rgb, to_grey_uint8
 from .lines.detect import LineConfig, detect_lines
 from .models.upal import UPAL, dkd
@@ -47,7 +55,9 @@ class ExtractorConfig:
     resize: int | None = option(
         None, "long side (px) the network sees; outputs stay in original pixels (default: full size)"
     )
-    max_side: int = option(4096, "larger images are resized to this long side, with a warning")
+    max_side: int = option(
+        DEFAULT_MAX_SIDE, "larger images are resized to this long side (the working resolution, plloc.config)"
+    )
     nms_radius: int | None = option(None, "keypoint NMS radius (default 2, chosen on castle-P19)")
     detection_threshold: float = option(0.0, "minimum keypoint score")
     min_line_length: float = option(15.0, "shortest line segment kept (px, original image)")
@@ -62,8 +72,8 @@ class ExtractorConfig:
         check_choice(self.precision, ("auto", "fp32", "bf16"), "precision")
         check_range(self.max_keypoints, "max_keypoints", 0)
         check_range(self.max_lines, "max_lines", 0)
-        check_range(self.resize, "resize", MIN_SIDE, allow_none=True)
-        check_range(self.max_side, "max_side", MIN_SIDE)
+        check_working_side(self.resize, "resize", allow_none=True)
+        check_working_side(self.max_side, "max_side")
         check_range(self.nms_radius, "nms_radius", 1, 16, allow_none=True)
         check_range(self.min_line_length, "min_line_length", 0.0, 1e6)
         # the score map is a sigmoid: a threshold of 1 or more keeps nothing

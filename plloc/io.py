@@ -42,6 +42,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -100,6 +101,38 @@ def code_identity(modules, distributions=("plloc",)) -> dict:
         "sources": {m.__name__: file_sha256(m.__file__) for m in modules},
         "versions": {d: version(d) for d in distributions},
     }
+
+
+def read_text(path: str | Path, what: str = "file") -> str:
+    """A UTF-8 text file; one that is not (a binary file, another encoding) raises ValueError
+    naming it and the fix."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(
+            f"{what.capitalize()} {path} is not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset "
+            f"{e.start}): give the text file it should be, saved as UTF-8."
+        ) from None
+
+
+def load_checkpoint(path: str | Path, what: str, fix: str) -> dict:
+    """A torch checkpoint (a dict) loaded safely (``weights_only=True``): a file that is not
+    one, or that holds Python objects (a malicious pickle), raises one ValueError naming
+    ``what`` and ``fix`` (never torch's advice to retry with ``weights_only=False``)."""
+    import torch
+
+    from .models.weights import unreadable_checkpoint_reason
+
+    path = Path(path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for bad files
+        why = unreadable_checkpoint_reason(path, e)[:160]
+        raise ValueError(f"Cannot load {what} {path}: {why}; {fix}.") from None
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("model"), dict):
+        raise ValueError(f"{what} {path} is not a plloc checkpoint (no 'model' state dict); {fix}.")
+    return ckpt
 
 
 class StageMismatch(ValueError):
@@ -230,39 +263,6 @@ def refuse_output_is_input(
             )
 
 
-@contextmanager
-def stage_file(
-    output: str | Path, identity: dict, what: str, overwrite: bool = False, flag: str = "--overwrite", **extra
-) -> Iterator[h5py.File]:
-    """Open a stage output for building or resuming; commit it atomically on success.
-
-    Resumes from ``<output>.partial`` (a killed run) or from the finished ``output``
-    (moved to the partial name, not copied); either is refused when its identity is not
-    ``identity`` (unless ``overwrite``, which starts afresh). When the block exits
-    normally, the partial file is renamed onto ``output``; when it raises, the partial
-    file stays for the next run to resume. Another process building the same output waits
-    (``output_lock``).
-    """
-    output = Path(output)
-    if output.is_dir():
-        raise ValueError(
-            f"The output {output} is a folder; give a file path, e.g. {output / (what + '.h5')}."
-        )
-    with output_lock(output):
-        partial = partial_path(output)
-        output.parent.mkdir(parents=True, exist_ok=True)
-        if overwrite:
-            partial.unlink(missing_ok=True)
-        h5 = None
-        if partial.exists():
-            try:
-                h5 = h5py.File(partial, "a")
-            except OSError:
-                logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
-                partial.unlink()
-        if h5 is None and output.exists() and not overwrite:
-            with open_h5(output) as old:
-                check_header(old, identity, what, flag)
 def _inside(path: Path, folder: Path) -> bool:
     """Whether ``path`` is ``folder`` or lies under it (links resolved)."""
     path, folder = path.resolve(), folder.resolve()
@@ -304,7 +304,44 @@ def refuse_outputs_in_inputs(
                     )
 
 
-            os.replace(output, partial)
+@contextmanager
+def stage_file(
+    output: str | Path, identity: dict, what: str, overwrite: bool = False, flag: str = "--overwrite", **extra
+) -> Iterator[h5py.File]:
+    """Open a stage output for building or resuming; commit it atomically on success.
+
+    Resumes from ``<output>.partial`` (a killed run) or from the finished ``output``
+    (copied to the partial name, so ``output`` stays whole while the stage runs); either
+    is refused when its identity is not ``identity`` (unless ``overwrite``, which starts
+    afresh). When the block exits normally, the partial file is renamed onto ``output``;
+    when it raises, the partial file stays for the next run to resume. Another process
+    building the same output waits (``output_lock``).
+    """
+    output = Path(output)
+    if output.is_dir():
+        raise ValueError(
+            f"The output {output} is a folder; give a file path, e.g. {output / (what + '.h5')}."
+        )
+    with output_lock(output):
+        partial = partial_path(output)
+        output.parent.mkdir(parents=True, exist_ok=True)
+        if overwrite:
+            partial.unlink(missing_ok=True)
+        h5 = None
+        if partial.exists():
+            try:
+                h5 = h5py.File(partial, "a")
+            except OSError:
+                logger.warning("Discarding unreadable partial file %s (killed mid-write).", partial)
+                partial.unlink()
+        if h5 is None and output.exists() and not overwrite:
+            with open_h5(output) as old:
+                check_header(old, identity, what, flag)
+            # copied, not moved: a run killed while it adds to the file leaves the finished
+            # output in place for other readers (the next run resumes from the partial copy)
+            copying = partial.with_name(partial.name + ".copying")
+            shutil.copyfile(output, copying)
+            os.replace(copying, partial)
             h5 = h5py.File(partial, "a")
         if h5 is not None:
             try:
@@ -323,6 +360,16 @@ def refuse_outputs_in_inputs(
 
 
 # ---- features.h5 ---------------------------------------------------------------------------
+
+
+def storable_name(name: str) -> bool:
+    """Whether an image name can key an HDF5 group (UTF-8: a file name of bytes that are
+    not UTF-8 cannot; ``plloc.image.read_image`` refuses such files)."""
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def features_digest(feats: Features) -> str:
@@ -353,19 +400,36 @@ def _is_features_group(obj) -> bool:
     )
 
 
-def feature_entries(h5: h5py.File) -> dict[str, dict]:
+def _group_digest(grp: h5py.Group) -> str:
+    """The digest of a group's stored arrays, computed as ``write_features`` did."""
+    w, h = (int(v) for v in grp.attrs["image_size"])
+    return array_digest(*(grp[k][()] for k in FEATURE_FIELDS), np.asarray((w, h)))
+
+
+def feature_entries(h5: h5py.File, verify: bool = False) -> dict[str, dict]:
     """Complete image groups: name -> {"digest", "image_sha256"}. A group that lacks a
-    dataset or its completion mark is not listed (a rerun recomputes it)."""
+    dataset or its completion mark is not listed (a rerun recomputes it); with ``verify``,
+    neither is one whose arrays no longer match their stored digest (changed or corrupt
+    data: a warning names it, and a resumed extraction redoes it)."""
     out: dict[str, dict] = {}
+    corrupt: list[str] = []
 
     def visit(name, obj):
         if _is_features_group(obj):
+            if verify and _group_digest(obj) != str(obj.attrs["digest"]):
+                corrupt.append(name)
+                return
             out[name] = {
                 "digest": str(obj.attrs["digest"]),
                 "image_sha256": str(obj.attrs.get("image_sha256", "")),
             }
 
     h5.visititems(visit)
+    if corrupt:
+        logger.warning(
+            "%s: the features of %d image(s) do not match their stored digest (changed or corrupt "
+            "data): %s; they are extracted again.", h5.filename, len(corrupt), corrupt[:5],
+        )  # fmt: skip
     return dict(sorted(out.items()))
 
 
@@ -403,16 +467,6 @@ def _group(h5: h5py.File, name: str) -> h5py.Group:
         names = list_images(h5)
         hint = f" It holds {len(names)} images, e.g. {names[:3]}." if names else " It holds no image."
         if not names:
-def storable_name(name: str) -> bool:
-    """Whether an image name can key an HDF5 group (UTF-8: a file name of bytes that are
-    not UTF-8 cannot; ``plloc.image.read_image`` refuses such files)."""
-    try:
-        name.encode("utf-8")
-    except UnicodeEncodeError:
-        return False
-    return True
-
-
             hint = f"{hint} {hloc_layout_hint(h5)}".rstrip()
         raise KeyError(f"No features for image '{name}' in {h5.filename}.{hint}")
     if not _is_features_group(obj):
@@ -461,6 +515,14 @@ def read_features_from(h5: h5py.File, name: str) -> Features:
     grp = _group(h5, name)
     data = {key: grp[key][()] for key in FEATURE_FIELDS}
     w, h = (int(v) for v in grp.attrs["image_size"])
+    # integrity on read: the arrays must be those the digest was taken of (a flipped byte, a
+    # hand-edited keypoint), or matches and maps would be built on them without a word
+    if array_digest(*data.values(), np.asarray((w, h))) != str(grp.attrs["digest"]):
+        raise ValueError(
+            f"{h5.filename}: the features of '{name}' do not match their stored digest (the file was "
+            "changed or is corrupt). Extract them again: rerun `plloc extract` on it (it redoes them), "
+            "or pass --overwrite."
+        )
     return validate_features(Features(**data, image_size=(w, h)), f"{h5.filename} '{name}'")
 
 
@@ -528,6 +590,18 @@ class FeatureFile(_StageReader):
         if name not in self.entries:
             _group(self.h5, name)  # raises the KeyError / ValueError that names the problem
         return self.entries[name]["digest"]
+
+    def verify(self, names) -> None:
+        """Refuse (ValueError naming them) images whose stored arrays no longer match their
+        digest: a stage that reuses the file by its recorded digests checks the data first."""
+        ent = self.entries
+        bad = [n for n in names if n in ent and _group_digest(self.h5[n]) != ent[n]["digest"]]
+        if bad:
+            raise ValueError(
+                f"{self.path}: the features of {len(bad)} image(s) do not match their stored digest (the "
+                f"file was changed or is corrupt): {bad[:5]}. Extract them again (`plloc extract` on the "
+                "file redoes them) or pass --overwrite."
+            )
 
     def read(self, name: str) -> Features:
         if name not in self._cache:

@@ -51,6 +51,20 @@ class LocalizationConfig:
         "match queries only to the database keypoints and lines that have a 3D point or line "
         "(--no-mapped-only: to all of them, then keep those)",
     )
+    max_focal_error: float = option(
+        0.1,
+        "a query's intrinsics are flagged when its inliers fit a focal more than this share from the "
+        "given one (chosen on castle-P19)",
+    )
+    max_principal_offset: float = option(
+        0.1, "... or when the principal point lies more than this share of the image size from its centre"
+    )
+    strict_intrinsics: bool = option(
+        False, "a query whose intrinsics are flagged fails (default: ok, with a warning in the status)"
+    )
+    refine_intrinsics: bool = option(
+        False, "localize a query whose focal is flagged again with the focal its inliers fit"
+    )
 
     def __post_init__(self):
         check_types(self)
@@ -59,6 +73,8 @@ class LocalizationConfig:
         check_range(self.max_line_error, "max_line_error", 0.0)
         check_range(self.min_inliers, "min_inliers", 3)
         check_range(self.min_inlier_ratio, "min_inlier_ratio", 0.0, 1.0)
+        check_range(self.max_focal_error, "max_focal_error", 0.0)
+        check_range(self.max_principal_offset, "max_principal_offset", 0.0, 0.5)
 
     @classmethod
     def from_dict(cls, options: dict) -> LocalizationConfig:
@@ -69,6 +85,53 @@ def _map_error(map_dir: Path, what: str) -> ValueError:
     return ValueError(
         f"The map {map_dir} is inconsistent: {what}. Rebuild it with `plloc triangulate ... --overwrite`."
     )
+
+
+def map_record_problem(record) -> str:
+    """What is wrong with a ``map.json`` record ("" when its fields have the types
+    ``plloc triangulate`` writes), so a hand-edited or damaged file is refused, not used."""
+    if not isinstance(record, dict):
+        return f"it holds a {type(record).__name__}, not an object"
+
+    def str_map(v) -> bool:
+        return isinstance(v, dict) and all(isinstance(a, str) and isinstance(b, str) for a, b in v.items())
+
+    checks = {
+        "plloc_map": lambda v: v == 1,
+        "features": str_map,
+        "features_identity": lambda v: isinstance(v, str),
+        "model": lambda v: isinstance(v, str),
+        "lines": lambda v: v is None or isinstance(v, str),
+    }
+    optional = {
+        "inputs": lambda v: isinstance(v, str),
+        "outputs": str_map,
+        "exports": str_map,
+        "unmatched": lambda v: isinstance(v, list) and all(isinstance(n, str) for n in v),
+        "reproj_limit": lambda v: v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)),
+    }
+    for key, ok in checks.items():
+        if key not in record:
+            return f"it lacks {key!r}"
+        if not ok(record[key]):
+            return f"its {key!r} is {str(record[key])[:60]!r}, not what plloc writes"
+    for key, ok in optional.items():
+        if key in record and not ok(record[key]):
+            return f"its {key!r} is {str(record[key])[:60]!r}, not what plloc writes"
+    return ""
+
+
+def read_map_record(map_dir: Path) -> dict:
+    """``map.json`` of a map folder, validated (ValueError naming the file and the fix)."""
+    path = Path(map_dir) / "map.json"
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        raise _map_error(map_dir, f"{path} is not valid JSON ({str(e)[:80]})") from None
+    problem = map_record_problem(record)
+    if problem:
+        raise _map_error(map_dir, f"{path}: {problem}")
+    return record
 
 
 @dataclass
@@ -82,6 +145,9 @@ class LocalizationMap:
     global_desc: np.ndarray
     num_points: int = 0
     num_lines: int = 0
+    features_identity: dict | None = None  # what extracted the map's features (features.h5)
+    weights_file: str = ""  # the name of the weights they were extracted with
+    map_dir: Path | None = None
 
     @classmethod
     def load(cls, map_dir: str | Path, vocabulary: int = 64) -> LocalizationMap:
@@ -96,7 +162,7 @@ class LocalizationMap:
                 raise FileNotFoundError(
                     f"{map_dir} is not a complete plloc map (no {need}): build one with `plloc triangulate`."
                 )
-        record = json.loads((map_dir / "map.json").read_text())
+        record = read_map_record(map_dir)
         rec = read_reference(map_dir / "model")
         if model_digest(rec) != record.get("model"):
             raise _map_error(map_dir, "model/ is not the model the map was built with")
@@ -109,6 +175,8 @@ class LocalizationMap:
                 )
             feats = {n: ff.read(n) for n in names}
             fid = ff.identity_digest
+            extractor_identity = ff.identity
+            weights_file = str(ff.h5.attrs.get("weights_file", ""))
         point_ids, xyz = {}, {pid: p.xyz for pid, p in rec.points3D.items()}
         for im in rec.images.values():
             kp = feats[im.name].keypoints
@@ -143,7 +211,66 @@ class LocalizationMap:
             raise _map_error(map_dir, "lines.h5 is missing")
         digests = {n: record["features"][n] for n in names}
         vlad, gd = _load_vlad(map_dir, names, feats, fid, digests, vocabulary)
-        return cls(names, feats, point_ids, xyz, segs, vlad, gd, len(xyz), ntracks)
+        return cls(
+            names,
+            feats,
+            point_ids,
+            xyz,
+            segs,
+            vlad,
+            gd,
+            len(xyz),
+            ntracks,
+            extractor_identity,
+            weights_file,
+            map_dir,
+        )
+
+    def check_extractor(self, model: Extractor) -> None:
+        """Refuse (ValueError with the flags to use) a query extractor other than the one that
+        made the map's features: other weights, or options that change what a feature is.
+        The working size (resize, max_side), the counts (max_keypoints, max_lines), precision
+        and device may differ: query and map features still match."""
+        stored = self.features_identity or {}
+        if "weights_sha256" not in stored:
+            logger.warning(
+                "%s records no extractor (features converted from another tool?): the query "
+                "extractor cannot be checked against it.", self.map_dir,
+            )  # fmt: skip
+            return
+        mine = model.describe()
+        problems = []
+        if stored.get("weights_sha256") != mine["weights_sha256"] or stored.get("kind") != mine["kind"]:
+            w = self.weights_file
+            if w == "embedded":
+                fix = "omit --weights (the map used the default embedded weights)"
+            elif w.startswith("embedded:"):  # another embedded model, e.g. embedded:fast
+                fix = f"--weights {w.split(':', 1)[1]}"
+            else:
+                fix = f"--weights {w}"
+            problems.append(
+                f"other weights (sha256 {str(stored.get('weights_sha256'))[:12]}... in the map, "
+                f"{mine['weights_sha256'][:12]}... here): pass {fix}"
+            )
+        free = {"resize", "max_side", "max_keypoints", "max_lines", "precision"}
+        s_ext, m_ext = stored.get("extractor", {}), mine["extractor"]
+        for k in sorted(set(s_ext) | set(m_ext)):
+            if k not in free and s_ext.get(k) != m_ext.get(k):
+                flag = "--" + k.replace("_", "-")
+                fix = f"omit {flag}" if s_ext.get(k) is None else f"pass {flag} {s_ext.get(k)}"
+                problems.append(f"{k} {m_ext.get(k)} here, {s_ext.get(k)} in the map: {fix}")
+        r_map, r_mine = stored.get("nms_radius"), mine["nms_radius"]
+        if r_map != r_mine and s_ext.get("nms_radius") == m_ext.get("nms_radius"):
+            problems.append(f"nms radius {r_mine} here, {r_map} in the map: pass --nms-radius {r_map}")
+        for k in ("lines", "distance_field"):
+            if stored.get(k) != mine[k]:
+                problems.append(f"other {k.replace('_', ' ')} options ({stored.get(k)} in the map)")
+        if problems:
+            raise ValueError(
+                f"The query extractor is not the one that made the map's features "
+                f"({self.map_dir}/features.h5): {'; '.join(problems)}. Query and map features must come "
+                "from the same weights and options."
+            )
 
     def mapped(self, name: str) -> tuple[Features, np.ndarray, np.ndarray]:
         """The database image's features that have a 3D point (keypoints) or a 3D line
@@ -190,9 +317,18 @@ def _load_vlad(map_dir: Path, names, feats, features_identity: str, digests: dic
             pass  # unreadable cache: recomputed
     vlad = VLAD.fit([feats[n].descriptors for n in names], k=min(vocabulary, 8 * len(names)))
     gd = np.stack([vlad.encode(feats[n].descriptors) for n in names])
+    if not os.access(map_dir, os.W_OK):  # a read-only map: nothing is written into it
+        logger.info("%s is not writable: the VLAD vocabulary is not cached (computed each run).", map_dir)
+        return vlad, gd
     tmp = cache.with_name(cache.stem + ".tmp.npz")
-    np.savez(tmp, centers=vlad.centers, key=np.array(key), **{"global": gd})
-    os.replace(tmp, cache)
+    try:
+        np.savez(tmp, centers=vlad.centers, key=np.array(key), **{"global": gd})
+        os.replace(tmp, cache)
+    except OSError as e:  # full disk, permissions: the cache is an optimisation only
+        logger.warning(
+            "Cannot cache the VLAD vocabulary in %s (%s); going on without.", cache, e.strerror or e
+        )
+        tmp.unlink(missing_ok=True)
     return vlad, gd
 
 
@@ -271,9 +407,41 @@ def _pose(corr, camera: dict, conf: LocalizationConfig, use_lines: bool) -> Pose
         "min_inliers": conf.min_inliers,
         "min_inlier_ratio": conf.min_inlier_ratio,
     }
-    if use_lines and len(l2):
-        return estimate_pose(p2, p3, camera, l2, l3, **opts)
-    return estimate_pose(p2, p3, camera, **opts)
+    lines = (l2, l3) if use_lines and len(l2) else ()
+    res = estimate_pose(p2, p3, camera, *lines, **opts)
+    if not res.ok:
+        return res
+    return _judge_intrinsics(res, p2, p3, lines, camera, conf, opts)
+
+
+def _judge_intrinsics(res: PoseResult, p2, p3, lines, camera, conf: LocalizationConfig, opts) -> PoseResult:
+    """The pose's intrinsics check (``plloc.intrinsics``): figures in ``res.intrinsics``, a
+    warning when flagged; with ``refine_intrinsics`` a flagged focal is replaced by the one
+    the inliers fit and the query localized again; with ``strict_intrinsics`` a query still
+    flagged fails."""
+    from .intrinsics import check_intrinsics, intrinsics_warning, refined_camera
+
+    inl = res.point_inliers
+    figures = check_intrinsics(p2[inl], p3[inl], camera, res.R, res.t)
+    warning = intrinsics_warning(figures, conf.max_focal_error, conf.max_principal_offset)
+    focal_off = np.isfinite(figures["focal_ratio"]) and abs(figures["focal_ratio"] - 1) > conf.max_focal_error
+    if warning and conf.refine_intrinsics and focal_off:
+        cam2 = refined_camera(camera, figures)
+        again = estimate_pose(p2, p3, cam2, *lines, **opts)
+        if again.ok:
+            f2 = check_intrinsics(p2[again.point_inliers], p3[again.point_inliers], cam2, again.R, again.t)
+            f2["refined_params"] = [float(v) for v in cam2["params"]]
+            f2["given_focal_ratio"] = figures["focal_ratio"]
+            res, figures = again, f2
+            warning = intrinsics_warning(figures, conf.max_focal_error, conf.max_principal_offset)
+    res.intrinsics = figures
+    if warning and conf.strict_intrinsics:
+        return PoseResult(
+            "failed", f"{warning} (--strict-intrinsics)", None, None, res.num_point_inliers,
+            res.num_line_inliers, intrinsics=figures,
+        )  # fmt: skip
+    res.warning = warning
+    return res
 
 
 def localize(
@@ -414,16 +582,33 @@ def format_table(table: dict) -> str:
 
 
 STATUS_HEADER = (
-    "# name status point_inliers line_inliers reason\n"
+    "# name status point_inliers line_inliers median_error_px focal_ratio reason\n"
     "# inliers: distinct 2D-3D correspondences (query keypoint, 3D point) and (query line, 3D line)\n"
     "# consistent with the pose; a query keypoint can see one 3D point through several retrieved images\n"
-    "# but is counted once.\n"
+    "# but is counted once (a failed query: those of its rejected pose, when it had one).\n"
+    "# median_error_px: the point inliers' reprojection error; focal_ratio: the focal they fit over the\n"
+    "# given one (plloc.intrinsics; - when not measured); reason: why it failed, or an ok query's warning.\n"
 )
+
+
+def status_line(name: str, r: PoseResult) -> str:
+    """One row of the status file (``STATUS_HEADER``)."""
+    fig = r.intrinsics or {}
+
+    def num(key: str, fmt: str) -> str:
+        v = fig.get(key)
+        return "-" if v is None or not np.isfinite(v) else format(v, fmt)
+
+    reason = r.reason or r.warning
+    return (
+        f"{name} {r.status} {r.num_point_inliers} {r.num_line_inliers} {num('median_error', '.2f')} "
+        f"{num('focal_ratio', '.3f')} {reason}"
+    ).rstrip()
 
 
 def write_results(path: str | Path, results: dict[str, PoseResult]) -> Path:
     """``name qw qx qy qz tx ty tz`` (cam_from_world) for the localized queries and a
-    ``<path>.status`` file (``name status point_inliers line_inliers reason``)."""
+    ``<path>.status`` file (``STATUS_HEADER``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rows, status = [], []
@@ -432,7 +617,7 @@ def write_results(path: str | Path, results: dict[str, PoseResult]) -> Path:
         if r.ok:
             q, t = r.qvec, r.t
             rows.append(f"{name} {' '.join(f'{v:.10f}' for v in q)} {' '.join(f'{v:.10f}' for v in t)}")
-        status.append(f"{name} {r.status} {r.num_point_inliers} {r.num_line_inliers} {r.reason}".rstrip())
+        status.append(status_line(name, r))
     # the poses file stays header-free (hloc's format); the status file explains itself
     for p, text, h in ((path, rows, ""), (path.with_name(path.name + ".status"), status, STATUS_HEADER)):
         tmp = p.with_name(p.name + ".tmp")

@@ -23,7 +23,9 @@ def read_pairs(path: str | Path) -> list[tuple[str, str]]:
     if not path.is_file():
         raise FileNotFoundError(f"Pairs file not found: {path}.")
     pairs = []
-    for k, line in enumerate(path.read_text().splitlines(), 1):
+    from .io import read_text
+
+    for k, line in enumerate(read_text(path, "pairs file").splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue

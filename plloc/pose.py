@@ -32,6 +32,8 @@ class PoseResult:
     num_line_inliers: int = 0
     point_inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     line_inliers: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    warning: str = ""  # an ok pose whose intrinsics look wrong (``check_intrinsics``)
+    intrinsics: dict = field(default_factory=dict)  # the check's figures (``check_intrinsics``)
 
     @property
     def ok(self) -> bool:
@@ -206,10 +208,12 @@ def estimate_pose(
     n = int(pin.sum() + lin.sum())
     if not np.isfinite(R).all() or not np.isfinite(t).all():
         return PoseResult("failed", "the solver returned no valid pose", **empty)
+    counts = {"num_point_inliers": int(pin.sum()), "num_line_inliers": int(lin.sum())}  # said in the status
     if n < min_inliers:
         return PoseResult(
             "failed",
             f"only {int(pin.sum())} point and {int(lin.sum())} line inliers (< {min_inliers})",
+            **counts,
             **empty,
         )
     total = len(p2) + len(l2)
@@ -218,6 +222,7 @@ def estimate_pose(
             "failed",
             f"only {n} of {total} correspondences are inliers (< {min_inlier_ratio:.0%}): "
             "the query is probably not in the map",
+            **counts,
             **empty,
         )
     return PoseResult("ok", "", R, t, int(pin.sum()), int(lin.sum()), pin, lin)

@@ -97,12 +97,16 @@ def test_localize_synthetic_7scenes(tmp_path):
     intr = tmp_path / "queries.txt"
     intr.write_text("".join(f"{n} PINHOLE 640 480 525 525 320 240\n" for n in names))
     res = tmp_path / "poses.txt"
+    own = tmp_path / "own"  # a folder of the queries alone (every image in it is a query)
+    for n in names:
+        (own / n).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(root / "synth" / n, own / n)
     proc = plloc_cli(
         "localize",
         "--map",
         out / "map",
         "--queries",
-        root / "synth",
+        own,
         "--intrinsics",
         intr,
         "-o",
@@ -115,7 +119,7 @@ def test_localize_synthetic_7scenes(tmp_path):
     first = res.read_text()
     journal = tmp_path / "poses.txt.queries.jsonl"
     assert len(journal.read_text().splitlines()) == 2
-    proc = plloc_cli("localize", "--map", out / "map", "--queries", root / "synth", "--intrinsics", intr,
+    proc = plloc_cli("localize", "--map", out / "map", "--queries", own, "--intrinsics", intr,
                      "-o", res, "--max-keypoints", 1024)  # fmt: skip
     assert "2 of 2 queries resumed" in proc.stderr and res.read_text() == first
     gt = {ln.split()[0]: ln.split()[1:] for ln in poses}
@@ -163,7 +167,7 @@ def test_localize_synthetic_7scenes(tmp_path):
     intr.write_text("".join(f"{n} PINHOLE 640 480 525 525 320 240\n" for n in names))
     # queries through a smaller network input (--resize): same poses within a few cm
     proc = plloc_cli(
-        "localize", "--map", out / "map", "--queries", root / "synth", "--intrinsics", intr,
+        "localize", "--map", out / "map", "--queries", own, "--intrinsics", intr,
         "-o", tmp_path / "new" / "small.txt", "--max-keypoints", 1024, "--resize", 480,
     )  # fmt: skip
     assert "2/2 queries localized" in proc.stdout
@@ -248,7 +252,7 @@ def test_published_7scenes_protocol(tmp_path):
 
 
 def test_query_journal_reuses_only_entries_of_the_same_inputs(tmp_path):
-    from plloc.datasets.localize_7scenes import QueryJournal
+    from plloc.journal import QueryJournal
     from plloc.pose import PoseResult
 
     img = tmp_path / "q.png"
@@ -277,7 +281,7 @@ def test_query_journal_reuses_only_entries_of_the_same_inputs(tmp_path):
     assert j2.key("q.png", img, cam, ["db1.png"]) != k
     img.write_bytes(b"image two")
     assert j2.key("q.png", img, cam, None) != k
-    from plloc.datasets.localize_7scenes import pose_code_identity
+    from plloc.journal import pose_code_identity
 
     code = pose_code_identity()  # journaled results of other matching / pose code are not reused
     assert "plloc.pose" in code["sources"] and len(code["sources"]["plloc.localization"]) == 64

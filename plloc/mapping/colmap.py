@@ -48,7 +48,33 @@ def read_reference(path: str | Path) -> pycolmap.Reconstruction:
     unposed = sorted(im.name for im in rec.images.values() if not im.has_pose)
     if unposed:
         raise ValueError(f"{len(unposed)} image(s) of {path} have no pose: {unposed[:5]}.")
+    check_model(rec, path)
     return rec
+
+
+def check_model(rec: pycolmap.Reconstruction, path) -> None:
+    """Validate a model's cameras like query cameras (``plloc.pose.check_camera``: a known
+    model, focal > 0, the principal point inside the image) and its poses (finite, unit
+    quaternions): ValueError naming the camera or image and ``path``."""
+    from ..pose import camera_dict, check_camera
+
+    for cid, cam in rec.cameras.items():
+        used = sorted(im.name for im in rec.images.values() if im.camera_id == cid)[:1]
+        of = f" (used by {used[0]})" if used else ""
+        check_camera(camera_dict(cam), where=f"{path}: camera {cid}{of}")
+    for im in rec.images.values():
+        pose = im.cam_from_world()
+        q, t = np.asarray(pose.rotation.quat, np.float64), np.asarray(pose.translation, np.float64)
+        if not (np.isfinite(q).all() and np.isfinite(t).all()):
+            raise ValueError(
+                f"{path}: the pose of image {im.name} holds NaN or infinite values; fix or remove the image."
+            )
+        if abs(np.linalg.norm(q) - 1.0) > 1e-3:
+            raise ValueError(
+                f"{path}: the rotation quaternion of image {im.name} has norm {np.linalg.norm(q):.4g}, "
+                "not 1; "
+                "COLMAP poses need unit quaternions (QW QX QY QZ): fix or remove the image."
+            )
 
 
 def subset_model(rec: pycolmap.Reconstruction, names: list[str], source) -> pycolmap.Reconstruction:

@@ -332,7 +332,13 @@ def _reusable_map(output: Path, inputs: str) -> dict | None:
         record = json.loads((output / "map.json").read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(record, dict) or record.get("inputs") != inputs:
+    from ..localization import map_record_problem
+
+    problem = map_record_problem(record)
+    if problem:  # a damaged or hand-edited map.json is rebuilt, never reused
+        logger.warning("Map in %s: map.json is damaged (%s); rebuilding the map.", output, problem)
+        return None
+    if record.get("inputs") != inputs:
         logger.info("Map in %s: built from other inputs or by older code; rebuilding it.", output)
         return None
     outputs, exports = record.get("outputs"), record.get("exports")
@@ -450,6 +456,7 @@ def triangulate_scene(
         feats = Path(features)
     with FeatureFile(feats) as ff:  # opened once, read by every step below
         unreadable = sorted(set(names) - set(ff.entries))
+        ff.verify(names)  # the map is reused by the recorded digests: the data must match them
         if features is not None:  # given by the caller: made from these images?
             extract.check_features_match_images(ff.entries, images, names, feats)
         if unreadable:
