@@ -513,11 +513,13 @@ def test_shipped_training_configs_load_and_point_at_the_project_layout(monkeypat
     from plloc.runtime import data_root
 
     repo = Path(__file__).resolve().parents[1]
-    configs = sorted((repo / "pipelines" / "train").glob("*.json"))
-    assert [p.name for p in configs][:6] == [
+    every = sorted((repo / "pipelines" / "train").glob("*.json"))
+    assert len(every) <= 8
+    # (a config with a "kind" is another trainer's, e.g. the fast model's: tests/test_fast.py)
+    configs = [p for p in every if "kind" not in json.loads(p.read_text())]
+    assert [p.name for p in configs] == [
         "gpu.json", "stage1.json", "stage2.json", "stage3.json", "stage4.json", "stage5.json"
     ]  # fmt: skip
-    assert len(configs) <= 8
     runs = repo / "runs"
     for root in (None, "/elsewhere/data"):
         if root:
