@@ -29,6 +29,7 @@ _PUBLIC = {
     "estimate_pose": "pose",
     "Features": "types",
     "Matches": "types",
+    "read_image": "image",
 }
 
 __all__ = [*sorted(_PUBLIC), "__version__"]

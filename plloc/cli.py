@@ -65,9 +65,21 @@ def _cmd_extract(args: argparse.Namespace) -> int:
     from . import extract
 
     model = _load_model(args)
+    stats: dict = {}
     with _pool(args) as pool:
-        out = extract.run(model, args.image_dir, args.output, overwrite=args.overwrite, pool=pool)
-    print(f"Features written to {out}")
+        out = extract.run(
+            model,
+            args.image_dir,
+            args.output,
+            overwrite=args.overwrite,
+            pool=pool,
+            cache=args.cache,
+            stats=stats,
+        )
+    print(
+        f"Features written to {out} ({stats.get('extracted', 0)} images extracted, "
+        f"{stats.get('cached', 0)} from the feature cache, {stats.get('done', 0)} already there)"
+    )
     return 0
 
 
@@ -207,7 +219,36 @@ def _cmd_show(args: argparse.Namespace) -> int:
                     f"{args.features}; pass the --features they were matched from, or match these features "
                     "again (`plloc match` with another -o, or --overwrite)."
                 ) from None
-        canvas = draw_matches(images[0], images[1], feats[0], feats[1], m, H=H, names=(a, b))
+        inliers, what = None, "inliers"
+        if H is None:  # inliers and outliers of the pair's own epipolar geometry
+            from .viz import epipolar_inliers
+
+            inliers, what = epipolar_inliers(feats[0], feats[1], m)
+            n = len(m.point_matches)
+            print(
+                f"{a} - {b}: {n} point matches, {int(inliers.sum())} {what} (green), "
+                f"{n - int(inliers.sum())} outliers (red); {len(m.line_matches)} line matches"
+            )
+        else:
+            from .evaluation import point_errors
+
+            ok = point_errors(feats[0].keypoints, feats[1].keypoints, m.point_matches, H) <= 3.0
+            print(
+                f"{a} - {b}: {len(ok)} point matches, {int(ok.sum())} correct within 3 px of the "
+                f"homography (green), {len(ok) - int(ok.sum())} wrong (red); "
+                f"{len(m.line_matches)} line matches"
+            )
+        canvas = draw_matches(
+            images[0],
+            images[1],
+            feats[0],
+            feats[1],
+            m,
+            H=H,
+            names=(a, b),
+            point_inliers=inliers,
+            inliers_what=what,
+        )
     print(f"Picture written to {save_png(args.output, canvas)}")
     return 0
 
@@ -247,6 +288,7 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
         rec if names is None else subset_model(rec, names, reference), images
     )  # before the model
     model = _load_model(args)
+    _start_stage_log(output)
     res = triangulate_scene(
         images,
         reference,
@@ -258,17 +300,32 @@ def _cmd_triangulate(args: argparse.Namespace) -> int:
         image_names=names,
         features=args.features,
         matches=args.matches,
+        cache=args.cache,
     )
-    _print_mapping(res)
+    _print_mapping(res, output)
     return 0
 
 
-def _print_mapping(res) -> None:
+def _start_stage_log(output) -> None:
+    """A new stage log, rewritten to OUTPUT/timings.json after each stage."""
+    from .runtime import stage_log
+
+    Path(output).mkdir(parents=True, exist_ok=True)
+    stage_log(clear=True, file=Path(output) / "timings.json")
+
+
+def _print_mapping(res, output) -> None:
+    from .runtime import format_stages, stage_log
+
     for k, v in res.summary().items():
         print(f"{k:>32}: {v:.3f}" if isinstance(v, float) else f"{k:>32}: {v}")
     print(f"Model written to {res.model_dir}")
     for k, v in res.outputs.items():
         print(f"{k:>32}: {v}")
+    stages = stage_log(clear=True)
+    if stages:
+        print(format_stages(stages))
+        print(f"(stage times: {Path(output) / 'timings.json'})")
 
 
 def _cmd_reconstruct(args: argparse.Namespace) -> int:
@@ -284,8 +341,19 @@ def _cmd_reconstruct(args: argparse.Namespace) -> int:
             ) from None
     conf = from_arguments(ReconstructionConfig, args, camera_params=params)
     model = _load_model(args)
-    res = reconstruct(args.images, args.output, model=model, config=conf, overwrite=args.overwrite)
-    _print_mapping(res)
+    _start_stage_log(args.output)
+    res = reconstruct(
+        args.images, args.output, model=model, config=conf, overwrite=args.overwrite, cache=args.cache
+    )
+    _print_mapping(res, args.output)
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from .view import write_html
+
+    out = write_html(args.map, args.output)
+    print(f"Interactive map written to {out} (one self-contained file: open it in a browser, offline)")
     return 0
 
 
@@ -557,6 +625,16 @@ def _model_flags(p: argparse.ArgumentParser) -> None:
     add_arguments(p, ExtractorConfig, title="extraction")
 
 
+def _cache_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--no-cache",
+        dest="cache",
+        action="store_false",
+        help="turn off the feature cache shared by output folders (an image extracted before with "
+        "the same weights and options is copied from $PLLOC_FEATURE_CACHE or ~/.cache/plloc/features)",
+    )
+
+
 def _cluster_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group('distributed (Ray, pip install "plloc[cluster]")')
     g.add_argument(
@@ -606,6 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("image_dir", help="folder of images (searched recursively)")
     p.add_argument("-o", "--output", required=True, help="features.h5 to write (resumed when it exists)")
     p.add_argument("--overwrite", action="store_true", help="recompute instead of resuming")
+    _cache_flag(p)
     _cluster_flags(p)
     _model_flags(p)
     p.set_defaults(func=_cmd_extract)
@@ -679,6 +758,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--matches", default=None, help="use this matches.h5 (with --features); its pairs are mapped"
     )
+    _cache_flag(p)
     add_arguments(p, TriangulationConfig, title="mapping")
     _model_flags(p)
     _match_flags(p, exclude=("guided",))  # --guided is the pose-guided point matching here
@@ -691,9 +771,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--camera-params", default=None, help="known intrinsics, e.g. 525,525,320,240 (kept fixed)"
     )
     p.add_argument("--overwrite", action="store_true", help="recompute the cached features and matches")
+    _cache_flag(p)
     add_arguments(p, ReconstructionConfig, title="SfM")
     _model_flags(p)
     p.set_defaults(func=_cmd_reconstruct)
+
+    p = cmd(
+        "view",
+        'write a map as one interactive, self-contained HTML file (points, 3D lines, cameras; '
+        'pip install "plloc[view]")',
+    )
+    p.add_argument("map", help="map folder of `plloc triangulate` / `plloc reconstruct` (or a COLMAP model)")
+    p.add_argument("-o", "--output", default="map.html", help="HTML file to write")
+    p.set_defaults(func=_cmd_view)
 
     p = cmd("localize", "point+line visual localization (7-Scenes or your own queries)")
     p.add_argument(

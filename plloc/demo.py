@@ -19,7 +19,7 @@ def run_demo(output: str | Path, weights=None, n_train: int = 20, n_test: int = 
     from .localization import LocalizationConfig, LocalizationMap, format_table, localize_one
     from .match import match_pair
     from .synthetic import write_7scenes
-    from .viz import draw_matches, save_png
+    from .viz import draw_matches, epipolar_inliers, save_png
 
     output = Path(output)
     t0 = time.perf_counter()
@@ -45,9 +45,24 @@ def run_demo(output: str | Path, weights=None, n_train: int = 20, n_test: int = 
     pose = localize_one(model, lmap, q, _camera(scene_root / "synthetic"), conf, feats=fq)
     inl = f"{pose.num_point_inliers} point and {pose.num_line_inliers} line inliers"
     print(f"\nQuery {qname}: {pose.status}, {inl}")
+    ok, what = epipolar_inliers(fq, lmap.features[db], m)
+    print(
+        f"query_matches.png: {len(m.point_matches)} point matches with map image {db}, {int(ok.sum())} "
+        f"{what} (green), {len(ok) - int(ok.sum())} outliers (red); the pose's inliers above are "
+        "2D-3D correspondences over all retrieved map images"
+    )
     pic = save_png(
         output / "query_matches.png",
-        draw_matches(q, img_db, fq, lmap.features[db], m, names=(f"query {qname}", f"map {db}")),
+        draw_matches(
+            q,
+            img_db,
+            fq,
+            lmap.features[db],
+            m,
+            names=(f"query {qname}", f"map {db}"),
+            point_inliers=ok,
+            inliers_what=what,
+        ),
     )
     for f in ("lines.obj", "lines.ply", "points.ply", "top_view.png"):
         print(f"{f:>16}: {output / 'map' / f}")

@@ -6,16 +6,22 @@ image is done (``plloc.io.stage_file``), so a killed run never leaves a corrupt
 its weights: reusing it with other weights or options is refused unless ``overwrite``.
 Each image's features record the sha256 of the image file they came from: an image
 whose content changed is extracted again.
+
+Features are also kept in a content-addressed cache shared by every output folder
+(``plloc.cache``: image sha256 + weights sha256 + options and code digest), so an image
+already extracted with the same weights and options is copied, not extracted again.
 """
 
 from __future__ import annotations
 
 import logging
+import time
 import warnings
 from pathlib import Path
 
 from tqdm import tqdm
 
+from .cache import FeatureCache
 from .extractor import Extractor
 from .image import IMAGE_EXTENSIONS, read_image
 from .io import feature_entries, file_sha256, stage_file, storable_name, write_features
@@ -74,6 +80,8 @@ def run(
     names: list[str] | None = None,
     overwrite: bool = False,
     pool=None,
+    cache: bool | str | Path = True,
+    stats: dict | None = None,
 ) -> Path:
     """Extract features of every image under ``image_dir`` into ``output``.
 
@@ -85,6 +93,13 @@ def run(
         overwrite: recompute everything instead of resuming.
         pool: a ``plloc.distributed.RayPool`` to fan the images out over its workers
             (the model must come from ``plloc.load_model``).
+        cache: take the features of images extracted before with the same weights and
+            options from the feature cache and add new ones to it (``plloc.cache``);
+            a folder: use that cache folder; False: neither read nor write it.
+            ``overwrite`` extracts again without reading it.
+        stats: a dict that receives how many images were ``done`` already (in ``output``),
+            taken from the ``cached`` features (in ``cache_seconds``), ``extracted`` (in
+            ``extract_seconds``) and ``failed``.
 
     Returns:
         ``output``. Images that cannot be read are skipped with a warning (and retried
@@ -119,9 +134,30 @@ def run(
                 changed[:5],
             )
         todo = [n for n in names if n not in stored or n in changed]
+        done_before = len(names) - len(todo)
+        fc = None
+        if cache is not False and cache is not None:
+            fc = FeatureCache(identity, None if cache is True else cache)
+        cached, t_cache = [], time.perf_counter()
+        if fc is not None and not overwrite:
+            for name in todo:
+                feats = fc.get(sha[name])
+                if feats is not None:
+                    write_features(h5, name, feats, image_sha256=sha[name])
+                    cached.append(name)
+            if cached:
+                h5.flush()
+                todo = [n for n in todo if n not in set(cached)]
+        cache_seconds = time.perf_counter() - t_cache
         logger.info(
-            "Extracting %d images (%d already done) into %s", len(todo), len(names) - len(todo), output
+            "Extracting %d images (%d already done, %d from the feature cache%s) into %s",
+            len(todo),
+            done_before,
+            len(cached),
+            f" {fc.root}" if fc is not None else ": off",
+            output,
         )
+        t_extract = time.perf_counter()
         if pool is not None and todo:
             for name in todo:  # stale groups are replaced by the workers' ones
                 if name in h5:
@@ -130,7 +166,16 @@ def run(
             merge_shards(h5, output, identity)
             done = feature_entries(h5)
             failed = [n for n in todo if n not in done]  # unreadable: the workers skipped them
+            if fc is not None:
+                from .io import read_features_from
+
+                for name in todo:
+                    if name in done:
+                        fc.put(sha[name], read_features_from(h5, name))
+            extracted = len(todo) - len(failed)
             todo = []
+        else:
+            extracted = 0
         trim = HeapTrimmer(16)
         for name in tqdm(todo, desc="extract", unit="img", disable=not todo):
             trim.step()
@@ -149,6 +194,18 @@ def run(
                 logger.warning("%s: %s", name, w.message)
             write_features(h5, name, feats, image_sha256=sha[name])
             h5.flush()
+            extracted += 1
+            if fc is not None:
+                fc.put(sha[name], feats)
+        if stats is not None:
+            stats.update(
+                done=done_before,
+                cached=len(cached),
+                extracted=extracted,
+                extract_seconds=time.perf_counter() - t_extract,
+                cache_seconds=cache_seconds,
+                failed=len(failed),
+            )
         if names and len(failed) == len(names):  # nothing to commit: an empty file is no result
             raise ValueError(
                 f"None of the {len(names)} image(s) in {image_dir} could be read (see the warnings above); "

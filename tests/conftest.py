@@ -20,6 +20,12 @@ def _seed():
     np.random.seed(0)  # noqa: NPY002 - seeds any legacy global-RNG use
 
 
+@pytest.fixture(autouse=True)
+def _feature_cache(tmp_path_factory, monkeypatch):
+    """Each test gets its own, empty feature cache (plloc.cache), never the user's."""
+    monkeypatch.setenv("PLLOC_FEATURE_CACHE", str(tmp_path_factory.mktemp("feature_cache")))
+
+
 @pytest.fixture(scope="session")
 def random_checkpoint(tmp_path_factory) -> Path:
     """A plloc checkpoint of a randomly initialised UPAL (with DF head)."""

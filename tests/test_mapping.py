@@ -156,7 +156,8 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     # tracks, 95.5 % in every run, with 1 or 2 threads; with the adaptive observation filter,
     # 2026-12-19: 930 points, 23 line tracks, 97.6 %)
     assert s["points3D"] > 500 and s["median_reprojection_error"] < 1.0, s
-    assert s["line_tracks_3plus_views"] >= 20 and s["median_line_reprojection_error"] < 1.5, s
+    assert s["line_tracks"] >= 20 and s["median_line_reprojection_error"] < 1.5, s
+    assert "lines_in_map_images" in s and s["line_tracks_by_views"].startswith("4: "), s
     assert 2.0 <= res.reproj_limit < 4.0, res.reproj_limit  # exact poses: the adaptive limit tightens
     pts = np.array([p.xyz for p in res.reconstruction.points3D.values()])
     ac = accuracy_completeness(pts, scan_points(tmp_path / "eth3d", "synthetic"))
@@ -263,7 +264,7 @@ def test_mapper_attempts_keep_the_best_fit(tmp_path, monkeypatch, caplog):
     outcomes = {0: [Rec(8, 0.70), Rec(3, 0.2)], 1: [Rec(8, 0.28)], 2: [Rec(7, 0.10)], 5: [], 6: [Rec(4, 0.3)]}
     seeds = []
 
-    def fake(db, images, out, options):
+    def fake(db, images, out, options, **callbacks):
         seeds.append(options.random_seed)
         return dict(enumerate(outcomes[options.random_seed]))
 

@@ -334,12 +334,18 @@ def detect_lines(
         distance_field: optional H x W distance-to-line map in pixels (the network's DF
             head output); given, the paper's fast LSD runs on its device; absent, the
             classical LSD runs on the image.
-        **options: fields of ``LineConfig``.
+        **options: fields of ``LineConfig``. Filters: ``min_length`` (px, default 0: every
+            segment is kept) and ``max_lines`` (the longest; default: all).
 
     Returns:
         lines: L x 2 x 2 float32 endpoints (x, y), COLMAP pixel convention (centre of the
             top-left pixel at (0.5, 0.5)).
         scores: L float32, sqrt of the length in pixels; lines sorted by decreasing score.
+
+    ``Extractor.extract`` runs this with ``min_length=ExtractorConfig.min_line_length``
+    (15 px of the original image) and ``max_lines=3000``, so ``f.lines`` holds fewer
+    segments than a call with the defaults on the same image and distance field (which
+    also keeps the many short ones); pass ``min_length=15`` to compare like with like.
     """
     conf = LineConfig.from_dict(options)
     if distance_field is None:

@@ -126,46 +126,104 @@ def read_tracks(path: str | Path) -> tuple[list[LineTrack], list[str], dict | No
 
 
 def lines_in_view_png(
-    path: str | Path, image: np.ndarray, view, segments: np.ndarray, edges: np.ndarray, name: str = ""
-) -> Path:
-    """The 3D lines projected into one image: green where the image's own 2D line
-    segments (``edges``, L x 2 x 2) support the projection (``evaluation_lines3d``'s test:
-    within 2 px and 5 deg along at least half of it), red where they do not."""
-    from ..evaluation_lines3d import HeldOutView, project_segment, support_fraction
-    from ..viz import SHIFT, _bgr, _label, _pt, save_png
+    path: str | Path,
+    image: np.ndarray,
+    view,
+    tracks,
+    view_index: int,
+    name: str = "",
+    points2d: np.ndarray | None = None,
+    depths: np.ndarray | None = None,
+) -> tuple[Path, dict]:
+    """The 3D lines projected into one image (``image``: undistorted to ``view``'s pinhole
+    camera, RGB), each coloured by its class (``plloc.mapping.judge``): lifted from this image,
+    along its 2D lines (match missed), likely occluded, or unsupported; the image's own 2D
+    segments faint beneath. The legend gives each class's meaning and count. Returns the
+    path and the counts."""
+    from ..viz import SHIFT, _bgr, _pt, save_png
+    from .judge import CLASSES, COLOURS, LEGEND, MIN_VISIBLE, judge_view
 
     h, w = image.shape[:2]
-    hv = HeldOutView(view.K, view.R, view.t, w, h, np.asarray(edges, np.float64))
-    canvas = (_bgr(image) * 0.5).astype(np.uint8)
-    good = bad = 0
-    for seg in np.asarray(segments, np.float64).reshape(-1, 2, 3):
-        p = project_segment(hv, seg)
-        if p is None or np.linalg.norm(p[1] - p[0]) < 5:
+    cls, proj = judge_view(view, view_index, tracks, w, h, points2d, depths)
+    canvas = (_bgr(image) * 0.45).astype(np.uint8)
+    for seg in np.asarray(view.lines, np.float64).reshape(-1, 2, 2):  # the image's 2D lines
+        cv2.line(canvas, _pt(seg[0]), _pt(seg[1]), (150, 150, 150), 1, cv2.LINE_AA, SHIFT)
+    order = np.argsort(-cls, kind="stable")  # supported lines drawn last, on top
+    for k in order:
+        if cls[k] < 0:
             continue
-        ok = support_fraction(p, hv.lines) >= 0.5
-        good, bad = good + ok, bad + (not ok)
-        cv2.line(canvas, _pt(p[0]), _pt(p[1]), (60, 220, 60) if ok else (50, 50, 240), 2, cv2.LINE_AA, SHIFT)
-    _label(
-        canvas, [name, f"3D lines projected: {good} supported by this image's edges (green), {bad} not (red)"]
-    )
-    return save_png(path, canvas)
+        q = proj[k]
+        colour = COLOURS[CLASSES[cls[k]]]
+        cv2.line(canvas, _pt(q[0]), _pt(q[1]), colour, 2, cv2.LINE_AA, SHIFT)
+    counts = {c: int((cls == i).sum()) for i, c in enumerate(CLASSES)}
+    seen = sum(counts.values())
+    text = [
+        name,
+        f"{seen} of {len(tracks)} 3D lines project here (>= {MIN_VISIBLE:g} px inside the image); "
+        "grey: this image's 2D lines",
+    ]
+    for c in CLASSES:
+        share = f"{100 * counts[c] / seen:.0f} %" if seen else "-"
+        text.append(f"{counts[c]:>5} ({share})  {LEGEND[c]}")
+    # the legend on a panel below the image (it fits small images too and hides no line)
+    text = [t for t in text if t]
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.5
+    width = max(cv2.getTextSize(t, font, scale, 1)[0][0] for t in text) + 40
+    panel = np.full((22 * len(text) + 12, max(w, width), 3), 30, np.uint8)
+    for i, t in enumerate(text):
+        y = 22 * (i + 1)
+        cv2.putText(panel, t, (30, y), font, scale, (235, 235, 235), 1, cv2.LINE_AA)
+        k = i - (len(text) - len(CLASSES))
+        if k >= 0:  # the colour key of each class's line
+            cv2.rectangle(panel, (8, y - 11), (20, y + 1), COLOURS[CLASSES[k]], -1)
+    full = np.zeros((h + len(panel), max(w, width), 3), np.uint8)
+    full[:h, :w] = canvas
+    full[h:] = panel
+    return save_png(path, full), {"seen": seen, **counts}
+
+
+def line_histogram(tracks, top: int = 10) -> str:
+    """Views per track as 'views: tracks' pairs, e.g. '4: 120, 5: 80, 10+: 3'."""
+    if not tracks:
+        return "-"
+    nv = np.array([t.num_views for t in tracks])
+    parts = []
+    for v in range(int(nv.min()), min(int(nv.max()), top - 1) + 1):
+        parts.append(f"{v}: {int((nv == v).sum())}")
+    if nv.max() >= top:
+        parts.append(f"{top}+: {int((nv >= top).sum())}")
+    return ", ".join(parts)
 
 
 def export_map(
-    rec, tracks, views, names, output: Path, lines_identity: dict | None, image_dir: Path | None = None
+    rec,
+    tracks,
+    views,
+    names,
+    output: Path,
+    lines_identity: dict | None,
+    image_dir: Path | None = None,
+    units: str = "reference units",
 ) -> dict:
-    """lines.h5, lines.obj, lines.ply and lines_in_view.png (when lines were lifted),
-    points.ply and top_view.png in ``output``."""
+    """lines.h5, lines.obj, lines.ply, lines_in_view.png and line_report.json (when lines
+    were lifted), points.ply and top_view.png in ``output``. ``units``: the map's length
+    unit in the top view's scale bar (e.g. "m"; "model units: scale unknown" for SfM)."""
+    import json
+
     segs = np.array([t.segment for t in tracks]).reshape(-1, 2, 3)
     pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
     cols = np.array([p.color for p in rec.points3D.values()]).reshape(-1, 3)
     cams = [np.asarray(im.cam_from_world().matrix()) for im in rec.images.values() if im.has_pose]
     out = {}
     if lines_identity is not None:
+        from .judge import judge_map, undistort_image, view_observations
+
         out["lines_h5"] = write_tracks(output / "lines.h5", tracks, names, lines_identity)
         out["lines_obj"] = write_obj(output / "lines.obj", segs)
         out["lines_ply"] = write_ply_lines(output / "lines.ply", segs)
-        pinhole = False
+        report = {"line_tracks": len(tracks), "views_per_track": line_histogram(tracks)}
+        if tracks:
+            report["judged"] = judge_map(rec, tracks, views, names)
         if image_dir is not None and tracks:
             from ..image import read_image
 
@@ -173,17 +231,21 @@ def export_map(
                 [i for t in tracks for i in {s[0] for s in t.supports}], minlength=len(views)
             )
             k = int(np.argmax(counts))
-            by_name = {im.name: im for im in rec.images.values()}
-            pinhole = rec.cameras[by_name[names[k]].camera_id].model.name in ("SIMPLE_PINHOLE", "PINHOLE")
-        if pinhole:  # drawn on the raw image, so only where it has no distortion
+            im = {i.name: i for i in rec.images.values()}[names[k]]
+            cam = rec.cameras[im.camera_id]
             img = read_image(Path(image_dir) / names[k])
             if img.ndim == 2:
                 img = np.repeat(img[..., None], 3, axis=2)
-            out["lines_in_view"] = lines_in_view_png(
-                output / "lines_in_view.png", img, views[k], segs, views[k].lines, names[k]
+            xy, z = view_observations(rec, im, cam)
+            out["lines_in_view"], report["lines_in_view"] = lines_in_view_png(
+                output / "lines_in_view.png", undistort_image(cam, img), views[k], tracks, k, names[k], xy, z
             )
+            report["lines_in_view"]["image"] = names[k]
+        out["line_report"] = _atomic_write_text(
+            output / "line_report.json", json.dumps(report, indent=1, sort_keys=True) + "\n"
+        )
     out["points_ply"] = write_ply_points(output / "points.ply", pts, cols)
-    out["top_view"] = top_view_png(output / "top_view.png", pts, segs, cams)
+    out["top_view"] = top_view_png(output / "top_view.png", pts, segs, cams, units=units)
     return out
 
 
@@ -207,7 +269,8 @@ def top_view_png(
     """Orthographic view from above (along the cameras' mean up direction, else the
     scene's least-spread axis), framed on the 2nd-98th percentile of the map so stray
     points do not shrink it: points grey, 3D lines green, cameras red frusta, with a
-    legend (counts) and a scale bar in map units.
+    legend (counts) and a scale bar in ``units`` ("m" is drawn as "1 m"; another unit,
+    e.g. "model units: scale unknown" for a model of unknown scale, as "1 (model units: ...)").
 
     cameras: 3 x 4 cam_from_world matrices.
     """
@@ -292,7 +355,8 @@ def top_view_png(
     cv2.line(canvas, (x0, y0), (x1, y0), (30, 30, 30), 2)
     for x in (x0, x1):
         cv2.line(canvas, (x, y0 - 5), (x, y0 + 5), (30, 30, 30), 2)
-    cv2.putText(canvas, f"{bar:g} {units}", (x0, y0 - 10), font, 0.5, (30, 30, 30), 1, cv2.LINE_AA)
+    label = f"{bar:g} {units}" if units in ("m", "cm", "mm", "km") else f"{bar:g} ({units})"
+    cv2.putText(canvas, label, (x0, y0 - 10), font, 0.5, (30, 30, 30), 1, cv2.LINE_AA)
     cv2.putText(canvas, "top view", (size - 100, 24), font, 0.5, (30, 30, 30), 1, cv2.LINE_AA)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

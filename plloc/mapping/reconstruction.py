@@ -16,21 +16,31 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from .. import extract, match
 from ..config import check_choice, check_range, check_types, config_from_dict, option
 from ..extractor import Extractor, load_model
 from ..io import FeatureFile
 from ..pairs import exhaustive_pairs, retrieval_pairs, write_pairs
-from ..runtime import import_pycolmap
+from ..runtime import import_pycolmap, stage
 from .colmap import model_digest, quiet_colmap
 from .export import export_map
 from .lines3d import LiftConfig, track_errors
-from .triangulation import TriangulationResult, lift_scene_lines, read_pair_matches, write_map_identity
+from .triangulation import (
+    TriangulationResult,
+    lift_scene_lines,
+    read_line_report,
+    read_pair_matches,
+    run_extraction,
+    write_map_identity,
+)
 
 pycolmap = import_pycolmap()
 
 CAMERA_MODES = ("auto", "single", "per_folder", "per_image")
+# SfM recovers a model up to scale: its top view's scale bar is in model units, never metres
+UNKNOWN_SCALE = "model units: scale unknown"
 
 
 def auto_pairs_exhaustive(num_images: int, num_matched: int) -> bool:
@@ -134,7 +144,9 @@ def _largest(recs: dict) -> pycolmap.Reconstruction | None:
     return max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
 
 
-def _incremental(db_path: Path, images: Path, sfm: Path, conf: ReconstructionConfig):
+def _incremental(
+    db_path: Path, images: Path, sfm: Path, conf: ReconstructionConfig, num_images: int | None = None
+):
     """``conf.attempts`` incremental mapper runs with consecutive seeds; the largest model of
     each, and of those the one with the most registered images, then the lowest mean
     reprojection error. On a scene seen mostly as one plane (most pairs verified as
@@ -151,9 +163,35 @@ def _incremental(db_path: Path, images: Path, sfm: Path, conf: ReconstructionCon
             opts.ba_refine_extra_params = False
         out = sfm / str(k)
         out.mkdir()
-        rec = _largest(pycolmap.incremental_mapping(str(db_path), str(images), str(out), options=opts))
+        run = f" (run {k + 1} of {conf.attempts}, seed {opts.random_seed})" if conf.attempts > 1 else ""
+        # COLMAP calls these when it starts a model and each time it registers (or tries) an
+        # image: a live count of its steps, not a fraction (a step can fail and be retried)
+        with tqdm(desc=f"COLMAP mapping{run}: registration steps", unit="step") as bar:
+
+            def first_pair(bar=bar):
+                bar.update(1)
+
+            def next_image(bar=bar):
+                bar.update(1)
+
+            recs = pycolmap.incremental_mapping(
+                str(db_path),
+                str(images),
+                str(out),
+                options=opts,
+                initial_image_pair_callback=first_pair,
+                next_image_callback=next_image,
+            )
+        rec = _largest(recs)
         if rec is not None:
             runs.append((opts.random_seed, rec.num_reg_images(), rec.compute_mean_reprojection_error(), rec))
+            logger.info(
+                "COLMAP mapping%s: %d of %s images registered, %.2f px mean reprojection error",
+                run,
+                runs[-1][1],
+                num_images if num_images is not None else "?",
+                runs[-1][2],
+            )
     if not runs:
         return None
     # most images, then lowest error, then the first seed
@@ -177,6 +215,7 @@ def reconstruct(
     config: ReconstructionConfig | None = None,
     lift_config: LiftConfig | None = None,
     overwrite: bool = False,
+    cache: bool | str | Path = True,
     **options,
 ) -> TriangulationResult:
     """Recover poses and structure of a folder of images.
@@ -188,6 +227,11 @@ def reconstruct(
             "single", "per_folder" or "per_image"; camera_model and, when known,
             camera_params (COLMAP pixels, e.g. PINHOLE [fx, fy, cx, cy]), kept fixed.
         overwrite: recompute the cached features and matches.
+        cache: the feature cache shared by output folders (``plloc.cache``; a folder, or
+            False: off).
+
+    Each stage is timed into the stage log (``plloc.runtime.stage_log``); COLMAP's mapping
+    shows a progress bar of the registered images.
     """
     conf = config or ReconstructionConfig.from_dict(options)
     images, output = Path(images), Path(output)
@@ -196,7 +240,7 @@ def reconstruct(
     if len(names) < 2:
         raise ValueError(f"Need at least two images in {images} to reconstruct, found {len(names)}.")
     model = model or load_model(max_keypoints=2048)
-    feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
+    feats = run_extraction(model, images, output / "features.h5", names, overwrite, cache)
     with FeatureFile(feats) as ff:
         readable = [n for n in names if n in ff.entries]  # unreadable images were skipped with a warning
     if len(readable) < 2:
@@ -231,7 +275,8 @@ def reconstruct(
             "%d retrieval pairs (%d per image) for %d images", len(pairs), conf.num_matched, len(names)
         )
     write_pairs(output / "pairs.txt", pairs)
-    matches = match.run(feats, pairs, output / "matches.h5", overwrite=overwrite)
+    with stage("matching", len(pairs)):
+        matches = match.run(feats, pairs, output / "matches.h5", overwrite=overwrite)
     (output / "map.json").unlink(missing_ok=True)
     db_path = output / "database.db"
     reader = pycolmap.ImageReaderOptions()
@@ -246,14 +291,18 @@ def reconstruct(
     verify = pycolmap.TwoViewGeometryOptions()
     verify.ransac.random_seed = conf.seed
     with quiet_colmap():
-        _database(db_path, images, names, feats, pair_matches, mode, reader)
-        pycolmap.verify_matches(str(db_path), str(output / "pairs.txt"), options=verify)
-        if conf.mapper == "global":
-            gopts = pycolmap.GlobalPipelineOptions()
-            gopts.random_seed = conf.seed
-            rec = _largest(pycolmap.global_mapping(str(db_path), str(images), str(sfm), options=gopts))
-        else:
-            rec = _incremental(db_path, images, sfm, conf)
+        with stage("database + verification", len(pairs)):
+            _database(db_path, images, names, feats, pair_matches, mode, reader)
+            logger.info("COLMAP geometric verification of %d pairs ...", len(pairs))
+            pycolmap.verify_matches(str(db_path), str(output / "pairs.txt"), options=verify)
+        with stage("COLMAP mapping", len(names)):
+            if conf.mapper == "global":
+                gopts = pycolmap.GlobalPipelineOptions()
+                gopts.random_seed = conf.seed
+                logger.info("COLMAP global mapping of %d images (no progress until it ends) ...", len(names))
+                rec = _largest(pycolmap.global_mapping(str(db_path), str(images), str(sfm), options=gopts))
+            else:
+                rec = _incremental(db_path, images, sfm, conf, len(names))
     if rec is None:
         raise RuntimeError(
             f"COLMAP registered no model from {len(names)} images: too few verified matches, or no "
@@ -273,18 +322,24 @@ def reconstruct(
     result = TriangulationResult(
         rec, final, feats, matches, pairs, unreg, unmatched_key="images_not_registered"
     )
-    for stale in ("lines.h5", "lines.obj", "lines.ply"):
+    for stale in ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png", "line_report.json"):
         (output / stale).unlink(missing_ok=True)
     lines_identity = None
     if conf.lines:
         lift = lift_config or LiftConfig()
         reg = {im.name for im in rec.images.values() if im.has_pose}
         pm = {k: v for k, v in pair_matches.items() if k[0] in reg and k[1] in reg}
-        tracks, views, vnames = lift_scene_lines(rec, feats, pm, lift)
+        with stage("line lifting", len(reg)):
+            tracks, views, vnames = lift_scene_lines(rec, feats, pm, lift)
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
         lines_identity = {"stage": "lines", "model": model_digest(rec), "lift": asdict(lift)}
-        result.outputs = export_map(rec, tracks, views, vnames, output, lines_identity, images)
+        with stage("export", len(reg)):
+            result.outputs = export_map(
+                rec, tracks, views, vnames, output, lines_identity, images, units=UNKNOWN_SCALE
+            )
+        result.line_report = read_line_report(result.outputs)
     else:
-        result.outputs = export_map(rec, [], [], [], output, None)
+        with stage("export", rec.num_reg_images()):
+            result.outputs = export_map(rec, [], [], [], output, None, units=UNKNOWN_SCALE)
     result.outputs["map"] = write_map_identity(output, rec, feats, lines_identity)
     return result

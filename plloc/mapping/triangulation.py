@@ -52,7 +52,7 @@ from .colmap import (
     write_two_view,
 )
 from .depth import correct_points_with_depth
-from .export import export_map
+from .export import export_map, line_histogram
 from .lines3d import LiftConfig, lift_lines, track_errors, views_from_reconstruction
 
 logger = logging.getLogger(__name__)
@@ -109,23 +109,34 @@ class TriangulationResult:
     outputs: dict = field(default_factory=dict)
     reproj_limit: float | None = None  # px, COLMAP's observation filter in the final pass
     unmatched_key: str = "images_without_matches"  # what ``unmatched`` counts, in the summary
+    line_report: dict = field(default_factory=dict)  # line_report.json (``export_map``)
 
     def summary(self) -> dict:
+        """The map in figures: images (registered / in the model), 3D points, the
+        observations per point, the views per 3D line track (a histogram: every track has
+        at least ``LiftConfig.min_views``), and how the lines fare in the map's images
+        (``plloc.mapping.judge``: supported, or unsupported and why)."""
+        from .judge import format_judgement
+
         rec = self.reconstruction
         errs = [p.error for p in rec.points3D.values()]
         lens = [p.track.length() for p in rec.points3D.values()]
-        return {
+        out = {
             "images": rec.num_images(),
+            "images_registered": rec.num_reg_images(),
             "points3D": rec.num_points3D(),
             "mean_track_length": float(np.mean(lens)) if lens else 0.0,
             "median_reprojection_error": float(np.median(errs)) if errs else float("nan"),
             "line_tracks": len(self.line_tracks),
-            "line_tracks_3plus_views": sum(t.num_views >= 3 for t in self.line_tracks),
+            "line_tracks_by_views": line_histogram(self.line_tracks),
             "median_line_reprojection_error": float(np.median(self.line_errors))
             if len(self.line_errors)
             else float("nan"),
-            self.unmatched_key: len(self.unmatched),
-        } | ({} if self.reproj_limit is None else {"reprojection_limit": self.reproj_limit})
+        }
+        if self.line_report.get("judged"):
+            out["lines_in_map_images"] = format_judgement(self.line_report["judged"])
+        out[self.unmatched_key] = len(self.unmatched)
+        return out | ({} if self.reproj_limit is None else {"reprojection_limit": self.reproj_limit})
 
 
 # The adaptive reprojection limit (``TriangulationConfig.adaptive_limit``), chosen on validation
@@ -196,6 +207,21 @@ def triangulate_adaptive(
     return tri, limit
 
 
+def run_extraction(model, images: Path, output: Path, names, overwrite: bool, cache) -> Path:
+    """``extract.run`` timed into the stage log: the whole stage ("map features", all
+    images), then how many images the network extracted and how many came from the feature
+    cache (rows with a leading "  ")."""
+    stats: dict = {}
+    with stage("map features", len(names)):
+        feats = extract.run(model, images, output, names=names, overwrite=overwrite, cache=cache, stats=stats)
+    if stats:
+        record_stage("  extracted", stats["extract_seconds"], stats["extracted"])
+        record_stage("  from the feature cache", stats["cache_seconds"], stats["cached"])
+        if stats["done"]:
+            record_stage("  already in features.h5", 0.0, stats["done"])
+    return feats
+
+
 def read_pair_matches(
     names, features: str | Path | FeatureFile, matches: Path, pairs
 ) -> dict[tuple[str, str], object]:
@@ -229,7 +255,15 @@ def lift_scene_lines(
         if pts:
             xy = undistort(rec.cameras[im.camera_id], np.array([a for a, _, _ in pts]))
             obs[k] = (xy, np.array([b for _, b, _ in pts]), np.array([c for _, _, c in pts]))
+    logger.info(
+        "Lifting 3D lines: %d images, %d line matches in %d pairs ...",
+        len(names),
+        sum(len(m) for m in lm.values()),
+        len(lm),
+    )
+    t = time.perf_counter()
     tracks = lift_lines(views, lm, config, point_obs=obs)
+    logger.info("Lifted %d 3D line tracks in %.1f s", len(tracks), time.perf_counter() - t)
     return tracks, views, names
 
 
@@ -259,7 +293,7 @@ def verify_and_write(
     return sorted(n for n, c in counts.items() if c == 0)
 
 
-_LINE_FILES = ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png")
+_LINE_FILES = ("lines.h5", "lines.obj", "lines.ply", "lines_in_view.png", "line_report.json")
 
 
 def mapping_code_identity() -> dict:
@@ -408,6 +442,7 @@ def triangulate_scene(
     features: str | Path | None = None,
     matches: str | Path | None = None,
     depth_identity: str | None = None,
+    cache: bool | str | Path = True,
     **options,
 ) -> TriangulationResult:
     """Triangulate the points of ``images`` with the cameras and poses of ``reference``.
@@ -438,6 +473,9 @@ def triangulate_scene(
         features, matches: use these stage files (e.g. converted from hloc with
             ``plloc convert --from hloc``) instead of extracting and matching; with
             ``matches``, the pairs are the ones it holds.
+        cache: the feature cache shared by output folders (``plloc.cache``; a folder, or
+            False: off). An image extracted before with the same weights and options is
+            not extracted again; the stage log says how many were.
     """
     conf = config or TriangulationConfig.from_dict(options)
     if config is not None and options:
@@ -450,8 +488,7 @@ def triangulate_scene(
     names = check_image_names(rec, images)
     if features is None:
         model = model or load_model(max_keypoints=2048)
-        with stage("map features", len(names)):
-            feats = extract.run(model, images, output / "features.h5", names=names, overwrite=overwrite)
+        feats = run_extraction(model, images, output / "features.h5", names, overwrite, cache)
     else:
         feats = Path(features)
     with FeatureFile(feats) as ff:  # opened once, read by every step below
@@ -541,6 +578,7 @@ def triangulate_scene(
             result.outputs = export_map(
                 tri, tracks, views, vnames, output, lines_identity, images if conf.lines else None
             )
+            result.line_report = read_line_report(result.outputs)
         result.outputs["map"] = write_map_identity(
             output, tri, ff, lines_identity, inputs, result.outputs, unmatched, limit
         )
@@ -578,4 +616,16 @@ def _load_result(output: Path, record: dict, ff: FeatureFile, matches: Path, pai
         result.line_tracks, result.line_errors = tracks, track_errors(views, tracks)
     result.outputs = {k: output / rel for k, rel in record.get("exports", {}).items()}
     result.outputs["map"] = output / "map.json"
+    result.line_report = read_line_report(result.outputs)
     return result
+
+
+def read_line_report(outputs: dict) -> dict:
+    """The map's line_report.json ({} when it has none)."""
+    path = outputs.get("line_report")
+    if path is None:
+        return {}
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return {}
