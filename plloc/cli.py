@@ -982,7 +982,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except (ValueError, KeyError, RuntimeError) as e:
         msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        if isinstance(e, RuntimeError) and "can't allocate memory" in str(e):  # torch under ulimit -v
+            msg = f"{_memory_message(args)} ({str(e).strip().splitlines()[-1][:120]})"
         print(f"plloc {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except Exception as e:  # OpenCV's cv2.error (insufficient memory, an odd file) is no ValueError
+        if not type(e).__module__.startswith("cv2"):
+            raise
+        last = (str(e).strip().splitlines() or [""])[-1][:160]
+        fix = _memory_message(args) if "memory" in last.lower() else "check the input files named above"
+        print(f"plloc {args.command}: error: OpenCV failed ({last}): {fix}", file=sys.stderr)
         return 2
     except Terminated:  # SIGTERM (exit_cleanly_on_sigterm); before its base class KeyboardInterrupt
         print("Terminated; rerun the same command to resume.", file=sys.stderr)

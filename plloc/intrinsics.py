@@ -85,16 +85,24 @@ def check_intrinsics(points2D, points3D, camera: dict, R, t) -> dict:
     return out
 
 
+def focal_flagged(figures: dict, max_focal_error: float) -> bool:
+    """Whether the best-fitting focal lies more than ``max_focal_error`` (a share) from the
+    given one, and more than 3 standard errors (a query whose points barely constrain the
+    focal is not flagged on noise)."""
+    ratio, sigma = figures.get("focal_ratio", float("nan")), figures.get("focal_sigma", float("nan"))
+    return bool(np.isfinite(ratio) and abs(ratio - 1) > max(max_focal_error, 3 * sigma))
+
+
 def intrinsics_warning(figures: dict, max_focal_error: float, max_principal_offset: float) -> str:
     """A sentence when ``figures`` (``check_intrinsics``) say the intrinsics disagree with
     the query's points: the best-fitting focal more than ``max_focal_error`` (a share) from
     the given one, or the principal point more than ``max_principal_offset`` of the image
     size from its centre; "" otherwise."""
     problems = []
-    ratio = figures.get("focal_ratio", float("nan"))
-    if np.isfinite(ratio) and abs(ratio - 1) > max_focal_error:
+    if focal_flagged(figures, max_focal_error):
+        ratio = figures["focal_ratio"]
         problems.append(
-            f"the inliers fit a focal {ratio:.2f} x the given one (+-{figures['focal_sigma']:.2f}; "
+            f"the inliers fit a focal {ratio:.3f} x the given one (+-{figures['focal_sigma']:.3f}; "
             f"flagged beyond +-{max_focal_error:.0%})"
         )
     if figures.get("principal_offset", 0.0) > max_principal_offset:

@@ -515,6 +515,7 @@ def read_features_from(h5: h5py.File, name: str) -> Features:
     grp = _group(h5, name)
     data = {key: grp[key][()] for key in FEATURE_FIELDS}
     w, h = (int(v) for v in grp.attrs["image_size"])
+    feats = validate_features(Features(**data, image_size=(w, h)), f"{h5.filename} '{name}'")
     # integrity on read: the arrays must be those the digest was taken of (a flipped byte, a
     # hand-edited keypoint), or matches and maps would be built on them without a word
     if array_digest(*data.values(), np.asarray((w, h))) != str(grp.attrs["digest"]):
@@ -523,7 +524,7 @@ def read_features_from(h5: h5py.File, name: str) -> Features:
             "changed or is corrupt). Extract them again: rerun `plloc extract` on it (it redoes them), "
             "or pass --overwrite."
         )
-    return validate_features(Features(**data, image_size=(w, h)), f"{h5.filename} '{name}'")
+    return feats
 
 
 def read_features(path: str | Path, name: str) -> Features:

@@ -52,9 +52,9 @@ class LocalizationConfig:
         "(--no-mapped-only: to all of them, then keep those)",
     )
     max_focal_error: float = option(
-        0.1,
-        "a query's intrinsics are flagged when its inliers fit a focal more than this share from the "
-        "given one (chosen on castle-P19)",
+        0.05,
+        "a query's intrinsics are flagged when its inliers fit a focal more than this share (and 3 "
+        "standard errors) from the given one (chosen on castle-P19)",
     )
     max_principal_offset: float = option(
         0.1, "... or when the principal point lies more than this share of the image size from its centre"
@@ -419,12 +419,12 @@ def _judge_intrinsics(res: PoseResult, p2, p3, lines, camera, conf: Localization
     warning when flagged; with ``refine_intrinsics`` a flagged focal is replaced by the one
     the inliers fit and the query localized again; with ``strict_intrinsics`` a query still
     flagged fails."""
-    from .intrinsics import check_intrinsics, intrinsics_warning, refined_camera
+    from .intrinsics import check_intrinsics, focal_flagged, intrinsics_warning, refined_camera
 
     inl = res.point_inliers
     figures = check_intrinsics(p2[inl], p3[inl], camera, res.R, res.t)
     warning = intrinsics_warning(figures, conf.max_focal_error, conf.max_principal_offset)
-    focal_off = np.isfinite(figures["focal_ratio"]) and abs(figures["focal_ratio"] - 1) > conf.max_focal_error
+    focal_off = focal_flagged(figures, conf.max_focal_error)
     if warning and conf.refine_intrinsics and focal_off:
         cam2 = refined_camera(camera, figures)
         again = estimate_pose(p2, p3, cam2, *lines, **opts)
@@ -600,6 +600,8 @@ def status_line(name: str, r: PoseResult) -> str:
         return "-" if v is None or not np.isfinite(v) else format(v, fmt)
 
     reason = r.reason or r.warning
+    if not reason and fig.get("refined_params"):  # --refine-intrinsics replaced the focal
+        reason = f"intrinsics refined: params {' '.join(f'{v:.2f}' for v in fig['refined_params'])}"
     return (
         f"{name} {r.status} {r.num_point_inliers} {r.num_line_inliers} {num('median_error', '.2f')} "
         f"{num('focal_ratio', '.3f')} {reason}"

@@ -89,7 +89,7 @@ def test_cli_errors(tmp_path, random_checkpoint):
     )
     assert proc.returncode == 2 and "No images" in proc.stderr
     proc = plloc_cli(
-        "extract", tmp_path, "-o", tmp_path / "f.h5", "--weights", tmp_path / "missing.pt", check=False
+        "extract", tmp_path / "empty", "-o", tmp_path / "f.h5", "--weights", tmp_path / "no.pt", check=False
     )
     assert proc.returncode == 2 and "Weights file not found" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -103,7 +103,7 @@ def test_cli_errors(tmp_path, random_checkpoint):
     imgs.mkdir()
     cv2.imwrite(str(imgs / "x.png"), sample_image(64, 64))
     before = (imgs / "x.png").read_bytes()
-    for out, what in ((imgs / "x.png", "is one of the images"), (imgs, "is a folder")):
+    for out, what in ((imgs / "x.png", "lies inside the input folder"), (imgs, "is the input")):
         proc = plloc_cli(
             "extract", imgs, "-o", out, "--weights", random_checkpoint, "--overwrite", check=False
         )

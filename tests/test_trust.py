@@ -216,6 +216,9 @@ def test_wrong_intrinsics_are_flagged(scene_map, tmp_path):
     refined = run([1.2 * f, 1.2 * f, cx, cy], refine_intrinsics=True)
     assert refined.ok and not refined.warning
     assert abs(refined.intrinsics["refined_params"][0] / f - 1) < 0.03
+    from plloc.localization import status_line
+
+    assert "intrinsics refined: params" in status_line(QUERIES[0], refined)
     c_good, c_ref = -good.R.T @ good.t, -refined.R.T @ refined.t
     assert np.linalg.norm(c_good - c_ref) < 0.05
 
@@ -525,3 +528,26 @@ def test_a_finished_output_stays_while_a_stage_adds_to_it(tmp_path):
         assert h5.attrs["x"] == 1
     with stage_file(out, {"a": 1}, "features") as h5:  # the rerun resumes from the partial copy
         assert h5.attrs["y"] == 2
+
+
+def test_allocation_failures_of_torch_and_opencv_name_the_fix(tmp_path, capsys, monkeypatch):
+    import plloc.cli as cli
+
+    _png(tmp_path / "i" / "a.png")
+    errors = (
+        RuntimeError("[enforce fail at alloc_cpu.cpp:117] DefaultCPUAllocator: can't allocate memory: 9 GB"),
+        cv2.error("OpenCV(5.1.0) alloc.cpp:73: error: (-4:Insufficient memory) Failed to allocate 9 GB"),
+    )
+    for err in errors:
+
+        def boom(args, err=err):
+            raise err
+
+        parser = cli.build_parser
+        monkeypatch.setattr(
+            cli, "build_parser", lambda boom=boom, parser=parser: _with_func(parser(), "extract", boom)
+        )
+        rc = main(["extract", str(tmp_path / "i"), "-o", str(tmp_path / "f.h5")])
+        out = capsys.readouterr().err
+        assert rc == 2 and "--max-side" in out and "Traceback" not in out, out
+        monkeypatch.undo()
