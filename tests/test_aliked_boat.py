@@ -35,6 +35,7 @@ def boat():
     return ims, np.loadtxt(root / "H1to2p")
 
 
+@pytest.mark.slow
 def test_aliked_n16_boat_mma(boat):
     (i0, i1), H = boat
     model = plloc.load_model(shared_path("teachers", "aliked-n16.pth"), device="cpu", precision="fp32")

@@ -34,6 +34,7 @@ def _digests(path):
         return {n: ff.digest(n) for n in ff.names}
 
 
+@pytest.mark.slow
 def test_second_output_folder_extracts_nothing(photos, model, tmp_path, monkeypatch, caplog):
     import plloc
     from plloc import extract

@@ -29,6 +29,7 @@ def image_dir(tmp_path):
     return root
 
 
+@pytest.mark.slow
 def test_extract_cli_layout_and_resume(image_dir, random_checkpoint, tmp_path):
     out = tmp_path / "features.h5"
     args = ["extract", image_dir, "-o", out, "--weights", random_checkpoint, "--max-keypoints", 64]
@@ -78,6 +79,7 @@ def test_extract_resumes_from_partial(image_dir, random_checkpoint, tmp_path):
         assert set(plloc.io.list_images(h5)) == {"a.png", "sub/b.jpg"}
 
 
+@pytest.mark.slow
 def test_cli_errors(tmp_path, random_checkpoint):
     proc = plloc_cli(
         "extract", tmp_path / "nope", "-o", tmp_path / "f.h5", "--weights", random_checkpoint, check=False

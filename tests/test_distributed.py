@@ -41,6 +41,7 @@ def pool():
     p.close()
 
 
+@pytest.mark.slow
 def test_two_workers_equal_one_process_and_resume(tmp_path, random_checkpoint, pool):
     from .test_cli import plloc_cli
 

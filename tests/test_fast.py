@@ -86,6 +86,7 @@ def test_training_windows_see_what_the_whole_image_gives(fast_random, tmp_path):
         assert not torch.allclose(win, whole, atol=2e-2) or m.all()  # the masked edge differs
 
 
+@pytest.mark.slow
 def test_fast_training_writes_a_fast_checkpoint_and_resumes(tmp_path):
     imgs = tmp_path / "imgs" / "set"
     imgs.mkdir(parents=True)

@@ -46,6 +46,7 @@ def other_checkpoint(path: Path, seed: int) -> Path:
     return path
 
 
+@pytest.mark.slow
 def test_weights_are_identified_by_content_not_name(images, tmp_path):
     a = other_checkpoint(tmp_path / "A" / "weights.pt", 1)
     b = other_checkpoint(tmp_path / "B" / "weights.pt", 2)  # same file name, other weights
@@ -77,6 +78,7 @@ def test_features_identity_records_resolved_defaults(random_checkpoint):
         assert extract.features_identity(bf16) != extract.features_identity(fp32)
 
 
+@pytest.mark.slow
 def test_matches_of_re_extracted_features_are_not_reused(images, tmp_path):
     a = other_checkpoint(tmp_path / "a.pt", 1)
     b = other_checkpoint(tmp_path / "b.pt", 2)
@@ -138,6 +140,7 @@ def test_incomplete_group_is_redone_and_nan_features_are_refused(images, tmp_pat
     assert len(read_features(out, "c.png").descriptors) == 16
 
 
+@pytest.mark.slow
 def test_truncated_inputs_give_one_line_errors(images, tmp_path, random_checkpoint):
     # a truncated JPEG is skipped with a warning, not extracted from a half-grey image
     ok = cv2.imencode(".jpg", sample_image(160, 120, seed=4))[1].tobytes()
@@ -336,6 +339,7 @@ def tiny_eth3d(root: Path) -> tuple[Path, Path]:
     return scene_paths(root, "synthetic")
 
 
+@pytest.mark.slow
 def test_triangulate_identity_overwrite_and_corrupt_matches(tmp_path, random_checkpoint):
     from plloc.mapping.triangulation import triangulate_scene
 
@@ -385,6 +389,7 @@ def test_triangulate_identity_overwrite_and_corrupt_matches(tmp_path, random_che
     )
 
 
+@pytest.mark.slow
 def test_map_parts_must_belong_together(tmp_path, random_checkpoint):
     from plloc.localization import LocalizationMap
     from plloc.mapping.triangulation import triangulate_scene

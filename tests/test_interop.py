@@ -138,6 +138,7 @@ def test_export_matches_refuses_matches_of_other_features(stage_files, tmp_path)
     hloc.export_matches(matches, feats, tmp_path / "mh.h5")  # its own features: fine
 
 
+@pytest.mark.slow
 def test_convert_refuses_output_that_is_an_input(stage_files, tmp_path):
     feats, matches, pairs = stage_files
     hf = hloc.export_features(feats, tmp_path / "h.h5")
@@ -164,6 +165,7 @@ def test_convert_refuses_output_that_is_an_input(stage_files, tmp_path):
     assert file_sha256(feats) == before[feats]
 
 
+@pytest.mark.slow
 def test_hloc_features_where_plloc_features_are_expected(stage_files, tmp_path):
     feats, matches, pairs = stage_files
     hf = hloc.export_features(feats, tmp_path / "h.h5")
@@ -190,6 +192,7 @@ def test_hloc_features_where_plloc_features_are_expected(stage_files, tmp_path):
         read_features(tmp_path / "old.h5", "c.png")
 
 
+@pytest.mark.slow
 def test_triangulate_from_hloc_files(tmp_path, random_checkpoint):
     """Points and matches from hloc's files (here: plloc's, converted), lines from plloc:
     the same map as the direct run."""

@@ -38,6 +38,7 @@ def _opencv(img: np.ndarray) -> np.ndarray:
     return cv2.createLineSegmentDetector().detect(img)[0].reshape(-1, 2, 2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["boat/img1.png", "graf/img1.png"])
 def test_classical_agrees_with_opencv(name):
     img = cv2.imread(str(shared_path("homography", name)), cv2.IMREAD_GRAYSCALE)

@@ -23,6 +23,7 @@ def test_vlad_retrieves_the_right_image():
         VLAD.fit([db[0][:3]], k=8)
 
 
+@pytest.mark.slow
 def test_localize_synthetic_7scenes(tmp_path):
     from plloc.synthetic import write_7scenes
 
@@ -207,6 +208,7 @@ def test_localize_errors(tmp_path):
     assert proc.returncode == 2 and "expected 'name MODEL WIDTH HEIGHT" in proc.stderr
 
 
+@pytest.mark.slow
 def test_published_7scenes_protocol(tmp_path):
     """hloc's layout of the published protocol: a COLMAP model of all frames (SfM pseudo
     ground truth, here the true poses in a world shifted by 30 cm), list_test.txt and

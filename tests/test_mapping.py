@@ -139,6 +139,7 @@ def test_eth3d_helpers(tmp_path):
     assert 0 < ac["completeness@5cm"] <= 100
 
 
+@pytest.mark.slow
 def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     """Known-pose triangulation + line lifting end to end with the embedded model."""
     import plloc
@@ -429,6 +430,7 @@ def test_triangulate_cli_errors(tmp_path):
     assert proc.returncode == 2 and "comma-separated numbers" in proc.stderr
 
 
+@pytest.mark.slow
 def test_depth_corrected_map_points(tmp_path):
     """Registered depth moves triangulated points onto the true surfaces."""
     import pycolmap
@@ -476,6 +478,7 @@ def test_sample_depth_is_bilinear_except_across_edges():
     assert d[2] == pytest.approx(2.02) and d[3] == pytest.approx(5.0)  # nearest across the edge
 
 
+@pytest.mark.slow
 def test_distorted_cameras_are_undistorted_for_lines(tmp_path):
     """A reference model with OPENCV cameras: verification and line lifting work on
     undistorted coordinates, so the 3D lines land on the true surfaces and reproject onto

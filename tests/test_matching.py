@@ -291,6 +291,7 @@ def test_match_stage_layout_resume_and_reverse(feature_file, tmp_path):
     assert draw_matches(img, img, fa, fb, none).ndim == 3
 
 
+@pytest.mark.slow
 def test_match_and_show_cli(feature_file, tmp_path):
     out = tmp_path / "m.h5"
     proc = plloc_cli("match", feature_file, "--exhaustive", "-o", out, "--guided")
@@ -367,6 +368,7 @@ def test_metrics():
     assert rep["rep@1"] < 0.5 and rep["rep@3"] > 0.9
 
 
+@pytest.mark.slow
 def test_boat_matching_bars():
     """Issue bars with ALIKED-n16 endpoints + classical lines, boat 1->2 at 800 px."""
     import plloc
@@ -386,6 +388,7 @@ def test_boat_matching_bars():
     assert len(lerr) >= 100 and (lerr[:100] <= 3).mean() >= 0.8
 
 
+@pytest.mark.slow
 def test_sequential_and_retrieval_pairs(feature_file, tmp_path):
     from plloc.pairs import retrieval_pairs, sequential_pairs
 

@@ -150,6 +150,7 @@ def _query_dir(scene, dst, names=QUERIES):
     return dst
 
 
+@pytest.mark.slow
 def test_localize_map_refuses_another_extractor(scene_map, tmp_path, random_checkpoint):
     from plloc.localization import LocalizationMap
 
@@ -169,6 +170,7 @@ def test_localize_map_refuses_another_extractor(scene_map, tmp_path, random_chec
     assert "Traceback" not in proc.stderr and not (tmp_path / "p.txt").exists()
 
 
+@pytest.mark.slow
 def test_localize_map_reports_every_query(scene_map, tmp_path):
     """One line per query with its inliers; a query image without intrinsics fails (not
     dropped); the status file gives the figures of the intrinsics check."""
@@ -190,6 +192,7 @@ def test_localize_map_reports_every_query(scene_map, tmp_path):
     assert status[QUERIES[1]][1] == "failed"
 
 
+@pytest.mark.slow
 def test_wrong_intrinsics_are_flagged(scene_map, tmp_path):
     """Focal +-20 % and swapped cx / cy are flagged (ok with a warning, failed with
     --strict-intrinsics); --refine-intrinsics recovers the focal and the pose."""
@@ -426,6 +429,7 @@ def test_reference_models_are_validated(tmp_path, capsys):
 # ---- maps, checkpoints, messages ----------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_map_json_with_other_types_is_refused_and_not_reused(scene_map, tmp_path, monkeypatch):
     from plloc.localization import LocalizationMap, map_record_problem
     from plloc.mapping import triangulation
@@ -445,6 +449,7 @@ def test_map_json_with_other_types_is_refused_and_not_reused(scene_map, tmp_path
         LocalizationMap.load(copy)
 
 
+@pytest.mark.slow
 def test_read_only_map_gets_no_cache_file(scene_map, tmp_path, monkeypatch):
     import plloc.localization as loc
 
