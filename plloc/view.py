@@ -5,7 +5,9 @@ The page holds the 3D points (their colours), every 3D line of ``lines.h5`` and 
 (``pip install "plloc[view]"``; about 5 MB): the page loads nothing from the network and
 opens from a local disk, offline. The map's data sit in the page as JSON
 (``<script type="application/json" id="plloc-map">``: ``points`` N x 3, ``colors`` N x 3
-uint8, ``lines`` T x 2 x 3, ``line_views`` T, ``cameras`` [{name, center, corners}]),
+uint8, ``lines`` T x 2 x 3, ``line_views`` T, ``cameras`` [{name, center, corners}],
+``frame`` [lo, hi]: the box shown, 90 % of the map and every camera, when far points lie
+outside it (``outside`` of them, said in the title; null: everything is shown)),
 readable by other tools too. World frame of the map; lengths in its units (metres for a
 metric reference, arbitrary for ``plloc reconstruct``).
 """
@@ -101,8 +103,24 @@ def map_data(map_dir: str | Path, max_points: int = MAX_POINTS) -> dict:
             .tolist()
         )
 
+    # the initial view frames 90 % of the map and every camera: stray far points (a distant
+    # background, a wrong triangulation) would otherwise shrink the map to a dot
+    allp = [a for a in (pts, segs.reshape(-1, 3)) if len(a)]
+    frame, outside = None, 0
+    if allp or centers:
+        body = np.concatenate(allp) if allp else np.array(centers).reshape(-1, 3)
+        lo, hi = np.percentile(body, 5, axis=0), np.percentile(body, 95, axis=0)
+        if centers:
+            c = np.array(centers).reshape(-1, 3)
+            lo, hi = np.minimum(lo, c.min(0)), np.maximum(hi, c.max(0))
+        pad = 0.1 * max(float((hi - lo).max()), 1e-6)
+        lo, hi = lo - pad, hi + pad
+        outside = int((~((pts >= lo) & (pts <= hi)).all(1)).sum())
+        frame = [r(lo), r(hi)] if outside else None  # nothing to leave out: show it all
     return {
         "plloc_view": 1,
+        "frame": frame,
+        "outside": outside if frame else 0,
         "name": map_dir.resolve().name,
         "points": r(pts),
         "colors": cols.tolist(),
@@ -138,10 +156,19 @@ _SCRIPT = r"""
   });
   traces.push({type: "scatter3d", mode: "lines", name: d.cameras.length + " cameras",
     x: cx, y: cy, z: cz, text: ct, hoverinfo: "text", line: {color: "rgb(220,40,40)", width: 2}});
-  var layout = {title: {text: "plloc map " + d.name}, margin: {l: 0, r: 0, t: 40, b: 0},
-    scene: {aspectmode: "data", xaxis: {title: {text: "x"}}, yaxis: {title: {text: "y"}},
-            zaxis: {title: {text: "z"}}},
-    legend: {x: 0, y: 1}};
+  var scene = {aspectmode: "data", xaxis: {title: {text: "x"}}, yaxis: {title: {text: "y"}},
+               zaxis: {title: {text: "z"}}};
+  if (d.frame) {  // framed on 90 % of the map and the cameras (far strays are outside)
+    var lo = d.frame[0], hi = d.frame[1], ext = [0, 1, 2].map(function (k) { return hi[k] - lo[k]; });
+    var m = Math.max.apply(null, ext);
+    ["xaxis", "yaxis", "zaxis"].forEach(function (a, k) { scene[a].range = [lo[k], hi[k]]; });
+    scene.aspectmode = "manual";
+    scene.aspectratio = {x: ext[0] / m, y: ext[1] / m, z: ext[2] / m};
+  }
+  var title = "plloc map " + d.name;
+  if (d.frame) { title += " (framed on the map's core: " + d.outside + " far points are outside the box)"; }
+  var layout = {title: {text: title}, margin: {l: 0, r: 0, t: 40, b: 0},
+    scene: scene, legend: {x: 0, y: 1}};
   Plotly.newPlot("plloc-plot", traces, layout, {displaylogo: false, responsive: true}).then(function () {
     document.title = "plloc map " + d.name + ": " + d.lines.length + " lines drawn";
     document.body.setAttribute("data-rendered", String(d.lines.length));

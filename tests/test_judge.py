@@ -46,6 +46,9 @@ def test_every_class_on_known_geometry(tmp_path):
     img = np.full((100, 100, 3), 128, np.uint8)
     path, counts = lines_in_view_png(tmp_path / "v.png", img, view, tracks, 0, "view", pts, depths)
     assert path.is_file() and counts == {"seen": 4, "lifted": 1, "along": 1, "occluded": 1, "unsupported": 1}
+    # a map without 3D lines still gets its picture (the image's 2D lines, zero counts)
+    _, none = lines_in_view_png(tmp_path / "n.png", img, view, [], 0, "view")
+    assert none == {"seen": 0, "lifted": 0, "along": 0, "occluded": 0, "unsupported": 0}
 
 
 def test_views_histogram_and_judgement_text():

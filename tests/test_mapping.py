@@ -193,8 +193,10 @@ def test_triangulation_on_synthetic_eth3d(tmp_path, monkeypatch):
     assert calls == [1], calls
     # recomputed by COLMAP (multi-threaded): the same map up to its arithmetic
     r = rebuilt.summary()
-    near = {k: pytest.approx(v, rel=0.02, abs=1 if isinstance(v, int) else 0.01) for k, v in s.items()}
-    assert r["images"] == s["images"] and r.keys() == s.keys() and all(r[k] == near[k] for k in s), (r, s)
+    # (the numbers; the line histogram and judgement texts follow the line count)
+    num = [k for k, v in s.items() if isinstance(v, int | float)]
+    near = {k: pytest.approx(s[k], rel=0.02, abs=1 if isinstance(s[k], int) else 0.01) for k in num}
+    assert r["images"] == s["images"] and r.keys() == s.keys() and all(r[k] == near[k] for k in num), (r, s)
     triangulate_scene(images, ref, tmp_path / "out", model=model, lift_config=LiftConfig(min_views=3))
     assert calls == [1, 1]  # other lifting options: rebuilt
     # a rerun with other options resumes from the cached features and matches

@@ -167,15 +167,17 @@ def lines_in_view_png(
         text.append(f"{counts[c]:>5} ({share})  {LEGEND[c]}")
     # the legend on a panel below the image (it fits small images too and hides no line)
     text = [t for t in text if t]
-    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.5
-    width = max(cv2.getTextSize(t, font, scale, 1)[0][0] for t in text) + 40
-    panel = np.full((22 * len(text) + 12, max(w, width), 3), 30, np.uint8)
+    z = max(1.0, w / 1280)  # text grows with large images, to stay readable when shrunk
+    font, scale, thick, step = cv2.FONT_HERSHEY_SIMPLEX, 0.5 * z, max(1, round(z)), round(22 * z)
+    width = max(cv2.getTextSize(t, font, scale, thick)[0][0] for t in text) + round(40 * z)
+    panel = np.full((step * len(text) + round(12 * z), max(w, width), 3), 30, np.uint8)
     for i, t in enumerate(text):
-        y = 22 * (i + 1)
-        cv2.putText(panel, t, (30, y), font, scale, (235, 235, 235), 1, cv2.LINE_AA)
+        y = step * (i + 1)
+        cv2.putText(panel, t, (round(30 * z), y), font, scale, (235, 235, 235), thick, cv2.LINE_AA)
         k = i - (len(text) - len(CLASSES))
         if k >= 0:  # the colour key of each class's line
-            cv2.rectangle(panel, (8, y - 11), (20, y + 1), COLOURS[CLASSES[k]], -1)
+            x0, x1 = round(8 * z), round(20 * z)
+            cv2.rectangle(panel, (x0, y - round(11 * z)), (x1, y + 1), COLOURS[CLASSES[k]], -1)
     full = np.zeros((h + len(panel), max(w, width), 3), np.uint8)
     full[:h, :w] = canvas
     full[h:] = panel
@@ -224,11 +226,12 @@ def export_map(
         report = {"line_tracks": len(tracks), "views_per_track": line_histogram(tracks)}
         if tracks:
             report["judged"] = judge_map(rec, tracks, views, names)
-        if image_dir is not None and tracks:
+        if image_dir is not None and views:  # (a map without 3D lines shows its 2D lines)
             from ..image import read_image
 
             counts = np.bincount(
-                [i for t in tracks for i in {s[0] for s in t.supports}], minlength=len(views)
+                np.array([i for t in tracks for i in {s[0] for s in t.supports}], np.int64),
+                minlength=len(views),
             )
             k = int(np.argmax(counts))
             im = {i.name: i for i in rec.images.values()}[names[k]]
