@@ -306,6 +306,7 @@ def test_bf16_scores_have_no_plateaus():
     assert (d[:, 1] < 1.0).mean() < 0.01  # 28 % before the fix, 0 % after
 
 
+@pytest.mark.slow
 def test_fast_cpu_paths_match_the_reference():
     """The CPU fast paths (numba NMS, numba bilinear sampling, BN folding, fused conv+ReLU,
     bf16 SDDH GEMMs) give the outputs of the plain torch ops within a tested tolerance."""
