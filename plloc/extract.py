@@ -150,12 +150,12 @@ def run(
                 todo = [n for n in todo if n not in set(cached)]
         cache_seconds = time.perf_counter() - t_cache
         logger.info(
-            "Extracting %d images (%d already done, %d from the feature cache%s) into %s",
+            "Extracting %d images (%d already done) into %s; %d from the feature cache (%s)",
             len(todo),
             done_before,
-            len(cached),
-            f" {fc.root}" if fc is not None else ": off",
             output,
+            len(cached),
+            fc.root if fc is not None else "off",
         )
         t_extract = time.perf_counter()
         if pool is not None and todo:
