@@ -132,8 +132,14 @@ def test_embedded_fast_model_shares_the_points_not_the_identity():
     assert fast.describe() != default.describe()
     assert plloc.load_model("default").weights_sha256 == default.weights_sha256
     fd, ff = default.extract(img), fast.extract(img)
-    assert np.allclose(fd.keypoints, ff.keypoints, atol=1e-3)
-    assert np.allclose(fd.descriptors, ff.descriptors, atol=1e-4)
+    # the same keypoints and descriptors up to float32 rounding (which can reorder near-equal
+    # scores, so they are paired by position)
+    from scipy.spatial import cKDTree
+
+    dist, idx = cKDTree(ff.keypoints).query(fd.keypoints)
+    same = dist < 1e-3
+    assert same.mean() > 0.99
+    assert np.abs(fd.descriptors[same] - ff.descriptors[idx[same]]).max() < 1e-4
     assert len(ff.lines) > 0.5 * len(fd.lines) > 0
     assert ff.distance_field.min() >= 0 and ff.distance_field.max() <= DF_RADIUS + 1e-4
 
@@ -148,3 +154,25 @@ def test_concat_parts_is_the_encoder_map():
     x = torch.rand(1, 3, 64, 96)
     with torch.no_grad():
         assert torch.equal(concat_parts(net.encoder_backbone.parts(x)), net.encoder_backbone(x))
+
+
+def test_a_map_of_one_model_refuses_queries_of_the_other():
+    """``localize --map``'s check: features of the default model and of the fast one never mix,
+    and the message names the --weights that fits the map."""
+    from plloc.localization import LocalizationMap
+
+    default, fast = plloc.load_model(), plloc.load_model("fast")
+
+    def map_of(model) -> LocalizationMap:
+        return LocalizationMap(
+            names=[], features={}, point_ids={}, xyz={}, line_segments={}, vlad=None,
+            global_desc=np.zeros((0, 1)), features_identity=model.describe(),
+            weights_file=model.weights_file, map_dir=None,
+        )  # fmt: skip
+
+    map_of(default).check_extractor(default)
+    map_of(fast).check_extractor(fast)
+    with pytest.raises(ValueError, match="--weights fast"):
+        map_of(fast).check_extractor(default)
+    with pytest.raises(ValueError, match="omit --weights"):
+        map_of(default).check_extractor(fast)

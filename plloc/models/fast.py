@@ -165,11 +165,13 @@ def lazy_dense(net, image: torch.Tensor, crop, top: int, left: int, bf16: bool):
     out = np.empty_like(full)
     upsample_add(full, [p[0].numpy() for p in proj[1:]], out)
     z = torch.from_numpy(out)[None].permute(0, 3, 1, 2)  # 1 x C x Hp x Wp, channels_last
-    # the score head after its first layer, on the padded map (as the materialised path)
-    x = torch.selu(z[:, :ns])
-    for layer in net.keypoint_and_junction_branch.score_head[2:]:
-        x = layer(x)
-    heat = torch.sigmoid(x)
+    # the score head after its first layer, on the padded map (as the materialised path), in
+    # fp32 under autocast too: in bf16 strong corners round to a score of exactly 1.0
+    with torch.autocast(device_type="cpu", enabled=False):
+        x = torch.selu(z[:, :ns])
+        for layer in net.keypoint_and_junction_branch.score_head[2:]:
+            x = layer(x)
+        heat = torch.sigmoid(x)
     # the DF head on the crop (its 3x3 layers zero-pad at the image border, as in training)
     d = z[crop][:, ns:]
     d = torch.relu_(d + folded["shift0"].view(1, -1, 1, 1))
