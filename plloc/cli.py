@@ -581,6 +581,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from .train.fast_df import FastDFConfig, is_fast_df_config, train_fast_df
+
+    if is_fast_df_config(args.config):  # the fast model's distance-field head
+        best = train_fast_df(FastDFConfig.from_file(args.config, steps=args.steps, out=args.out))
+        print(f"Best checkpoint: {best} (rerun the same command to resume; export it with plloc export)")
+        return 0
     from .train.trainer import TrainConfig, train
 
     conf = TrainConfig.from_file(args.config, steps=args.steps, device=args.device, out=args.out)
@@ -613,7 +619,8 @@ def _model_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--weights",
         default=None,
-        help="plloc checkpoint, official upal.tar or ALIKED .pth (default: the embedded model)",
+        help="an embedded model: upal (the default: the paper's network) or fast (the same points, a "
+        "distance-field head of 21x fewer multiply-adds); or a plloc checkpoint, upal.tar or an ALIKED .pth",
     )
     p.add_argument("--device", default="auto", help="auto (CUDA when available) | cpu | cuda")
     p.add_argument(
@@ -854,7 +861,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = cmd("demo", "synthetic scene -> point+line map -> localization table (no download)")
     p.add_argument("-o", "--output", default="plloc_demo", help="output folder")
-    p.add_argument("--weights", default=None, help="default: the embedded model")
+    p.add_argument("--weights", default=None, help="upal (default) | fast | a checkpoint file")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     p.set_defaults(func=_cmd_demo)
 

@@ -38,7 +38,7 @@ from .config import (
 from .image import resize_max_side, rgb_to_grey, to_float_rgb, to_grey_uint8
 from .lines.detect import LineConfig, detect_lines
 from .models.upal import UPAL, dkd
-from .models.weights import load_network, state_dict_digest
+from .models.weights import embedded_name, load_network, state_dict_digest
 from .types import Features
 
 logger = logging.getLogger(__name__)
@@ -237,7 +237,7 @@ class Extractor:
     @torch.inference_mode()
     def extract(
         self,
-        image: np.ndarray | torch.Tensor,
+        image: np.ndarray | torch.Tensor | str | Path,
         max_keypoints: int | None = None,
         max_lines: int | None = None,
         resize: int | None = None,
@@ -246,15 +246,26 @@ class Extractor:
         """Extract keypoints, descriptors, lines and line descriptors from one image.
 
         Args:
-            image: H x W x 3 RGB / H x W grey array (uint8, uint16, float in [0, 1]) or a
-                tensor (H x W, 3 x H x W, 1 x 3 x H x W; uint8, uint16 or float in [0, 1]).
-                Values outside those ranges are refused, not clipped.
+            image: an image file path (read with ``plloc.read_image``: RGB, so
+                ``extract(path)`` equals ``extract(plloc.read_image(path))``), an H x W x 3
+                RGB / H x W grey array (uint8, uint16, float in [0, 1]; OpenCV's
+                ``cv2.imread`` gives BGR: convert it, or pass the path) or a tensor (H x W,
+                3 x H x W, 1 x 3 x H x W; uint8, uint16 or float in [0, 1]). Values outside
+                those ranges are refused, not clipped.
             max_keypoints, max_lines, resize: override the extractor's config.
             timings: a dict that receives the milliseconds of each stage (profiling).
 
         Returns:
-            ``Features`` in original-image pixels, COLMAP convention.
+            ``Features`` in original-image pixels, COLMAP convention: at most
+            ``max_keypoints`` keypoints (highest scores, above ``detection_threshold``, NMS
+            radius ``nms_radius``) and at most ``max_lines`` segments (longest first), each
+            at least ``min_line_length`` px long (15 px by default; ``plloc.detect_lines``
+            keeps every length unless told, so it returns more, shorter segments).
         """
+        if isinstance(image, (str, Path)):
+            from .image import read_image
+
+            image = read_image(image)
         clock = _Clock(timings, self.device)
         c = self.config
         overrides = {"max_keypoints": max_keypoints, "max_lines": max_lines, "resize": resize}
@@ -281,7 +292,8 @@ class Extractor:
         clock("image")
         with self._autocast():
             dense = self.net.forward_dense(x)
-        feats = dense.features[0]
+        # one image's Fn: a C x H x W map, or a fast model's lazily sampled one (LazyFeatures)
+        feats = dense.features[0] if isinstance(dense.features, torch.Tensor) else dense.features
         heat = dense.heatmap[0].float()
         clock("network")
 
@@ -344,8 +356,10 @@ def load_model(
     """Load a point-line model ready for ``.extract``.
 
     Args:
-        weights: a plloc checkpoint, the official ``upal.tar`` or an ALIKED ``.pth``;
-            None loads plloc's embedded default weights.
+        weights: a plloc checkpoint, the official ``upal.tar`` or an ALIKED ``.pth``, or
+            an embedded model: None / "default" (the default, today "upal"), "upal" (the
+            paper's architecture) or "fast" (the same keypoints and descriptors with a
+            distance-field head of 21x fewer multiply-adds; a file of such a name: "./fast").
         device: "auto" (CUDA when available), "cpu" or "cuda".
         **options: ``ExtractorConfig`` fields (max_keypoints, resize, precision, ...);
             ``line_options`` (a dict of ``LineConfig`` fields) tunes the line detector.
@@ -353,9 +367,13 @@ def load_model(
     line_options = options.pop("line_options", None)
     config = ExtractorConfig.from_dict(options)
     net, kind, _, sha = load_network(weights, with_sha256=True)
-    name = "embedded" if weights is None else Path(weights).name
+    embedded = embedded_name(weights)
+    if embedded is None:
+        name = Path(weights).name
+    else:  # "embedded" for the paper's model (the name feature files have always recorded)
+        name = "embedded" if embedded == "upal" else f"embedded:{embedded}"
     spec = {
-        "weights": None if weights is None else str(Path(weights).resolve()),
+        "weights": embedded if embedded is not None else str(Path(weights).resolve()),
         "device": str(device),
         "options": {**config.to_dict(), "line_options": line_options},
     }
