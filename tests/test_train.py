@@ -566,6 +566,7 @@ def test_training_log_keeps_its_columns(tmp_path):
     assert [r["rel"] for r in rows] == ["", "3.0", ""] and not log.with_suffix(".tmp").exists()
 
 
+@pytest.mark.slow
 def test_pseudo_gt_cache_keeps_variants_and_never_reuses_another_input(tmp_path):
     """Entries are stored under their content identity: a second set of options adds its
     own fields next to the first (switching back recomputes nothing), and a changed image
