@@ -228,8 +228,8 @@ def test_options_validate_themselves():
 
     with pytest.raises(ValueError, match="'num_warps' must be an integer"):
         PseudoGTConfig(num_warps="3")
-    with pytest.raises(ValueError, match="'w_rel' must be a number"):
-        TrainConfig(w_rel="1").check()
+    with pytest.raises(ValueError, match="'w_kp' must be a number"):
+        TrainConfig(w_kp="1").check()
     with pytest.raises(ValueError, match="camera_params must be a sequence of numbers"):
         ReconstructionConfig(camera_model="PINHOLE", camera_params="1,2,3,4")
     for bad in ((-525.0, 525.0, 32.0, 24.0), (525.0, float("nan"), 32.0, 24.0), (0.0, 0.0, 32.0, 24.0)):
