@@ -79,7 +79,7 @@ def main() -> None:
             "points3D": s["points3D"],
             "track": s["mean_track_length"],
             "reproj": s["median_reprojection_error"],
-            "lines": s["line_tracks_3plus_views"],
+            "lines": s["line_tracks"],
             "line_reproj": s["median_line_reprojection_error"],
             "seconds": time.perf_counter() - t0,
         }

@@ -220,7 +220,7 @@ def eth3d_metrics(model, root: Path) -> dict:
     ac = accuracy_completeness(pts, scan_points(root, "synthetic"))
     return {
         "points": s["points3D"],
-        "lines": s["line_tracks_3plus_views"],
+        "lines": s["line_tracks"],
         "acc@1cm": ac["accuracy@1cm"],
         "acc@2cm": ac["accuracy@2cm"],
     }
