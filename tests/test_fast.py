@@ -117,6 +117,11 @@ def test_fast_training_writes_a_fast_checkpoint_and_resumes(tmp_path):
     cfg.write_text(json.dumps({**conf, "lr": 0.01}))
     with pytest.raises(ValueError, match="other inputs"):
         train_fast_df(FastDFConfig.from_file(cfg))
+    from fractions import Fraction
+
+    torch.save({"model": {}, "x": Fraction(1, 2)}, tmp_path / "run" / "last.pt")  # Python objects
+    with pytest.raises(ValueError, match="Python objects"):
+        train_fast_df(FastDFConfig.from_file(cfg))
     cfg.write_text(json.dumps({**conf, "kind": "upal"}))
     with pytest.raises(ValueError, match="fast_df"):
         FastDFConfig.from_file(cfg)

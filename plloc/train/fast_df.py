@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from ..config import check_range, check_types, config_from_dict
 from ..image import read_image, to_float_rgb
+from ..io import load_checkpoint
 from ..models.fast import DF_RADIUS, WIDTH
 from ..models.upal import UPAL
 from ..models.weights import load_network, sha256
@@ -259,13 +260,16 @@ def train_fast_df(conf: FastDFConfig) -> Path:
     step, best = 0, (float("inf"), -1)
     last = out / "last.pt"
     if last.is_file():
-        state = torch.load(last, map_location="cpu", weights_only=True)
+        fix = f"delete {last} to start the run anew"
+        state = load_checkpoint(last, "training state", fix)  # safe: tensors only
+        if not {"optimizer", "step", "best"} <= set(state):
+            raise ValueError(f"{last} is not a fast_df training state; {fix}.")
         if state.get("digest") != digest:
             raise ValueError(
                 f"{last} is a run with other inputs (config, images or teacher); "
                 "delete it or choose another 'out' to start anew."
             )
-        head.load_state_dict(state["head"])
+        head.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         step, best = int(state["step"]), tuple(state["best"])
         logger.info("resuming %s at step %d", last, step)
@@ -324,7 +328,7 @@ def train_fast_df(conf: FastDFConfig) -> Path:
                 _atomic_save(_checkpoint(net, conf, step, v), out / "best.pt")
             _atomic_save(
                 {
-                    "head": head.state_dict(),
+                    "model": head.state_dict(),
                     "optimizer": opt.state_dict(),
                     "step": step,
                     "best": list(best),
