@@ -73,7 +73,7 @@ def test_two_workers_equal_one_process_and_resume(tmp_path, random_checkpoint, p
     orig = pool.extract
     pool.extract = lambda spec, d, todo, o: seen.append(list(todo)) or orig(spec, d, todo, o)
     try:
-        extract.run(model, root, out, pool=pool)
+        extract.run(model, root, out, pool=pool, cache=False)  # the pool, not the feature cache
     finally:
         pool.extract = orig
     assert [sorted(s) for s in seen] == [sorted(names[2:])] and same(tmp_path / "dist.h5", out)
