@@ -84,15 +84,23 @@ def _clip_rect(p: np.ndarray, w: float, h: float) -> np.ndarray | None:
     return np.stack([p[0] + t0 * d, p[0] + t1 * d])
 
 
-def project_segment(view: HeldOutView, seg3d: np.ndarray) -> np.ndarray | None:
-    """Visible 2D part (2 x 2) of a 3D segment in a view, or None."""
+def visible_projection(view: HeldOutView, seg3d: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(visible 2D part 2 x 2, the 3D part in front of the camera 2 x 3) of a 3D segment in a
+    view, or None when no part of it is in front of the camera and inside the image."""
     seg = _clip_near(np.asarray(seg3d, np.float64), view.R, view.t)
     if seg is None:
         return None
     xc = seg @ view.R.T + view.t
     p = xc @ view.K.T
     p = p[:, :2] / p[:, 2:3]
-    return _clip_rect(p, view.width, view.height)
+    q = _clip_rect(p, view.width, view.height)
+    return None if q is None else (q, seg)
+
+
+def project_segment(view: HeldOutView, seg3d: np.ndarray) -> np.ndarray | None:
+    """Visible 2D part (2 x 2) of a 3D segment in a view, or None."""
+    vis = visible_projection(view, seg3d)
+    return None if vis is None else vis[0]
 
 
 def support_fraction(

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..evaluation_lines3d import HeldOutView, _clip_near, _clip_rect, support_fraction
+from ..evaluation_lines3d import HeldOutView, support_fraction, visible_projection
 
 CLASSES = ("lifted", "along", "occluded", "unsupported")
 # BGR colours of the classes in lines_in_view.png, and the words of its legend
@@ -46,16 +46,10 @@ OCCLUSION_MARGIN = 0.9  # a point in front is closer than this fraction of the l
 
 def _visible_part(view, seg3d: np.ndarray):
     """(2 x 2 projection, 2 x 3 visible 3D part) of a segment in a view, or None."""
-    seg = _clip_near(np.asarray(seg3d, np.float64), view.R, view.t)
-    if seg is None:
+    vis = visible_projection(view, seg3d)
+    if vis is None or np.linalg.norm(vis[0][1] - vis[0][0]) < MIN_VISIBLE:
         return None
-    xc = seg @ view.R.T + view.t
-    p = xc @ view.K.T
-    p = p[:, :2] / p[:, 2:3]
-    q = _clip_rect(p, view.width, view.height)
-    if q is None or np.linalg.norm(q[1] - q[0]) < MIN_VISIBLE:
-        return None
-    return q, seg
+    return vis
 
 
 def _occluded(view, seg3d: np.ndarray, q: np.ndarray, tree, depths: np.ndarray) -> bool:
