@@ -189,20 +189,22 @@ def test_localize_synthetic_7scenes(tmp_path):
 
 
 def test_localize_errors(tmp_path):
-    proc = plloc_cli("localize", "--scene", "stairs", "--root", tmp_path, "-o", tmp_path / "o", check=False)
+    data, out = tmp_path / "data", tmp_path / "out"  # outputs never inside an input folder
+    data.mkdir()
+    proc = plloc_cli("localize", "--scene", "stairs", "--root", data, "-o", out / "o", check=False)
     assert proc.returncode == 2 and "download_7scenes.py" in proc.stderr
     intr = tmp_path / "q.txt"
     intr.write_text("a.png PINHOLE 640\n")
     proc = plloc_cli(
         "localize",
         "--map",
-        tmp_path,
+        data,
         "--queries",
-        tmp_path,
+        data,
         "--intrinsics",
         intr,
         "-o",
-        tmp_path / "p.txt",
+        out / "p.txt",
         check=False,
     )
     assert proc.returncode == 2 and "expected 'name MODEL WIDTH HEIGHT" in proc.stderr

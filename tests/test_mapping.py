@@ -402,6 +402,9 @@ def test_point_guided_proposals_rescue_degenerate_lines():
 def test_triangulate_cli_errors(tmp_path):
     from .test_cli import plloc_cli
 
+    data, out = tmp_path / "data", tmp_path / "out"  # outputs never inside an input folder
+    data.mkdir()
+
     proc = plloc_cli(
         "triangulate",
         "--dataset",
@@ -409,25 +412,25 @@ def test_triangulate_cli_errors(tmp_path):
         "--scene",
         "courtyard",
         "--root",
-        tmp_path,
+        data,
         "-o",
-        tmp_path / "o",
+        out / "o",
         check=False,
     )
     assert proc.returncode == 2 and "download_eth3d.py" in proc.stderr
     proc = plloc_cli(
         "triangulate",
         "--images",
-        tmp_path,
+        data,
         "--reference",
-        tmp_path / "none",
+        data / "none",
         "-o",
-        tmp_path / "o",
+        out / "o",
         check=False,
     )
     assert proc.returncode == 2 and "Reference model folder not found" in proc.stderr
     proc = plloc_cli(
-        "reconstruct", "--images", tmp_path, "-o", tmp_path / "o", "--camera-params", "a,b", check=False
+        "reconstruct", "--images", data, "-o", out / "o", "--camera-params", "a,b", check=False
     )
     assert proc.returncode == 2 and "comma-separated numbers" in proc.stderr
 
