@@ -157,7 +157,10 @@ def load_network(weights: str | Path | None, with_sha256: bool = False):
     name = embedded_name(weights)
     path = embedded_weights(name) if name is not None else Path(weights)
     if not path.is_file():
-        raise FileNotFoundError(f"Weights file not found: {path}.")
+        raise FileNotFoundError(
+            f"Weights file not found: {path}. Pass a checkpoint file or an embedded model: "
+            f"{', '.join(sorted(EMBEDDED_MODELS))} (default: {DEFAULT_MODEL})."
+        )
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for bad files
