@@ -11,7 +11,7 @@ import torch
 
 import plloc
 from plloc.models.fast import DF_RADIUS
-from plloc.models.upal import UPAL, concat_parts
+from plloc.models.upal import UPAL, concat_parts, pad_to_stride
 from plloc.models.weights import load_network
 from plloc.sample import sample_image
 from plloc.train.fast_df import FastDFConfig, build_cache, fast_network, train_fast_df
@@ -74,10 +74,7 @@ def test_training_windows_see_what_the_whole_image_gives(fast_random, tmp_path):
         _, mirrored, r, c = s.origin
         x = rgb.flip(-1) if mirrored else rgb
         with torch.no_grad():
-            h, w = x.shape[-2:]
-            ph, pw = (32 - h % 32) % 32, (32 - w % 32) % 32
-            xp = torch.nn.functional.pad(x, (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2), mode="replicate")
-            crop = (slice(None), slice(None), slice(ph // 2, ph // 2 + h), slice(pw // 2, pw // 2 + w))
+            xp, crop, _, _ = pad_to_stride(x)
             whole = head(teacher.encoder_backbone.parts(xp), crop)[..., r : r + 64, c : c + 64]
             win = head.head(head.project_concat(s.feats.float()))
         m = s.mask

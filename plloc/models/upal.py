@@ -183,6 +183,17 @@ def concat_parts(parts: list[torch.Tensor]) -> torch.Tensor:
     return torch.cat([parts[0], *ups], dim=1)
 
 
+def pad_to_stride(image: torch.Tensor, stride: int = 32):
+    """(image replicate-padded to a multiple of ``stride`` on each side, centred; the slice of
+    the padded map that is the image; its top and left offsets in pixels)."""
+    h, w = image.shape[-2:]
+    ph, pw = (stride - h % stride) % stride, (stride - w % stride) % stride
+    top, left = ph // 2, pw // 2
+    if ph or pw:
+        image = F.pad(image, (left, pw - left, top, ph - top), mode="replicate")
+    return image, (slice(None), slice(None), slice(top, top + h), slice(left, left + w)), top, left
+
+
 class KeypointBranch(nn.Module):
     bf16_scores = False  # training diagnostic only (``emulate_bf16_defects``); not saved
 
@@ -442,9 +453,7 @@ class UPAL(nn.Module):
         self.keypoint_and_junction_branch = KeypointBranch(dim)
         self.descriptor_branch = SDDH(dim, num_samples)
         self.distance_field_branch = DistanceFieldBranch(dim) if with_distance_field else None
-        self.fast_distance_field_branch = (
-            FastDistanceFieldBranch(dim // 4) if fast_distance_field else None
-        )
+        self.fast_distance_field_branch = FastDistanceFieldBranch(dim // 4) if fast_distance_field else None
 
     @property
     def has_distance_field(self) -> bool:
@@ -479,12 +488,7 @@ class UPAL(nn.Module):
         """
         if image.shape[1] == 1:
             image = image.expand(-1, 3, -1, -1)
-        h, w = image.shape[-2:]
-        ph, pw = (32 - h % 32) % 32, (32 - w % 32) % 32
-        top, left = ph // 2, pw // 2
-        if ph or pw:
-            image = F.pad(image, (left, pw - left, top, ph - top), mode="replicate")
-        crop = (slice(None), slice(None), slice(top, top + h), slice(left, left + w))
+        image, crop, top, left = pad_to_stride(image)
         bf16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
         fused = (
             FUSED_NORMALIZE
@@ -515,7 +519,6 @@ class UPAL(nn.Module):
             df = DF_RADIUS * torch.exp(-y)
         return DenseOutput(heatmap=heat, features=fn, distance_field=df)
 
-
     def _forward_dense_fast(self, image, crop, top: int, left: int, bf16: bool, fused: bool) -> DenseOutput:
         """The fast model: lazily sampled Fn on the CPU inference path (after ``fused()``),
         else the same values through the materialised map (training, GPU, batches)."""
@@ -529,6 +532,7 @@ class UPAL(nn.Module):
         fn = F.normalize(full[crop], p=2, dim=1)
         y = self.fast_distance_field_branch(parts, crop).float()
         return DenseOutput(heatmap=heat, features=fn, distance_field=DF_RADIUS * torch.exp(-y))
+
 
 def emulate_bf16_defects(net: nn.Module, on: bool = True) -> None:
     """Reproduce, on purpose, the two bf16 defects that stages 1-3 of the shipped weights were

@@ -17,6 +17,15 @@ from ..runtime import data_root
 
 # how a training config names the data folder in its paths (replaced by ``data_root()``)
 DATA = "${PLLOC_DATA}"
+
+
+def resolve_config_path(p: str, base: Path) -> str:
+    """A path of a training config: ``${PLLOC_DATA}`` replaced by the data folder, relative
+    paths taken from ``base`` (the config file's folder)."""
+    q = Path(p.replace(DATA, str(data_root())))
+    return str(q if q.is_absolute() else (base / q).resolve())
+
+
 # options a checkpoint may lack, with what the runs before the option existed did
 BEFORE_OPTION = {"crop_aspect": "source"}
 
@@ -118,11 +127,9 @@ class TrainConfig:
         raw.update({k: v for k, v in overrides.items() if v is not None})
         conf = cls.from_dict(raw)
         base = path.resolve().parent
-        data = str(data_root())
 
         def rel(p: str) -> str:
-            p = Path(p.replace(DATA, data))
-            return str(p if p.is_absolute() else (base / p).resolve())
+            return resolve_config_path(p, base)
 
         conf.images = [rel(p) for p in conf.images]
         conf.desc_teacher = rel(conf.desc_teacher)

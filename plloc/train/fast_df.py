@@ -26,21 +26,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 from ..config import check_range, check_types, config_from_dict
 from ..image import read_image, to_float_rgb
 from ..io import load_checkpoint
 from ..models.fast import DF_RADIUS, WIDTH
-from ..models.upal import UPAL
+from ..models.upal import UPAL, pad_to_stride
 from ..models.weights import load_network, sha256
-from ..runtime import data_root
+from .config import DATA, resolve_config_path
 from .data import find_images
 
 logger = logging.getLogger(__name__)
 
-DATA = "${PLLOC_DATA}"
 KIND = "fast_df"
 
 
@@ -104,10 +102,7 @@ class FastDFConfig:
         base = path.resolve().parent
 
         def resolve(p):
-            if p is None:
-                return None
-            p = str(p).replace(DATA, str(data_root()))
-            return str(p if Path(p).is_absolute() else (base / p).resolve())
+            return None if p is None else resolve_config_path(str(p), base)
 
         for key in ("images",):
             if key in raw and isinstance(raw[key], list):
@@ -146,15 +141,6 @@ class _Sample:
         self.mask = mask  # 1 x 1 x S x S bool
 
 
-def _pad_crop(image: torch.Tensor):
-    h, w = image.shape[-2:]
-    ph, pw = (32 - h % 32) % 32, (32 - w % 32) % 32
-    top, left = ph // 2, pw // 2
-    if ph or pw:
-        image = F.pad(image, (left, pw - left, top, ph - top), mode="replicate")
-    return image, (slice(None), slice(None), slice(top, top + h), slice(left, left + w))
-
-
 MARGIN = 2  # the head's two 3x3 layers: pixels this close to a window edge see its padding
 
 
@@ -175,7 +161,7 @@ def build_cache(
         for mirrored in (False, True) if flip else (False,):
             x = rgb.flip(-1) if mirrored else rgb
             with torch.inference_mode():
-                padded, crop = _pad_crop(x.contiguous(memory_format=torch.channels_last))
+                padded, crop, _, _ = pad_to_stride(x.contiguous(memory_format=torch.channels_last))
                 fn_full, norm = fused.encoder_backbone.normalized(padded, False)
                 fn = fn_full[crop]
                 d = DF_RADIUS * torch.exp(-fused.distance_field_branch(fn).float())
