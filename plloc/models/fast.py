@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-DF_RADIUS = 5.0  # the same range as the paper's head: (0, r] pixels
+DF_RADIUS = 5.0  # r: both heads predict the distance field in (0, r] pixels
 
 WIDTH = 16
 

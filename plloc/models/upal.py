@@ -17,9 +17,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from .deform import DeformConv3x3
-from .fast import FastDistanceFieldBranch, LazyFeatures, lazy_dense
+from .fast import DF_RADIUS, FastDistanceFieldBranch, LazyFeatures, lazy_dense
 
-DF_RADIUS = 5.0  # r: the distance field is predicted in (0, r] pixels
 # SDDH's GEMMs in bf16 when the feature map is bf16 (CPU inference)
 SDDH_BF16_GEMM = True
 # CPU inference (fp32 or bf16): upsampling, concatenation and normalisation of Fn in one numba pass
